@@ -1,11 +1,14 @@
 """The ``mapcal`` command line. Each subcommand parses its arguments here and calls one function elsewhere.
 
-Exit status: 0 success; 2 bad input (one ``error: ...`` line on stderr, no traceback); 1 anything else.
+Exit status: 0 success; 2 bad input, a stopped or interrupted run (one ``error: ...`` line on stderr, no
+traceback); 1 anything else. ``run`` and ``rehearse`` treat SIGTERM and SIGHUP like Ctrl-C: the arm is stopped,
+the run marked ``stopped`` and its recording closed, and the message says how to resume.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from mapcal.errors import InputError
@@ -182,8 +185,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def _stop_on_signals() -> None:
+    """Ctrl-C, SIGTERM and SIGHUP raise KeyboardInterrupt("SIGINT"/"SIGTERM"/"SIGHUP") in the main thread; the
+    first one only: the stop and its clean-up (stop the arm, mark the run, close the recording) then run to the end."""
+    def handler(signum, frame):  # noqa: ARG001
+        for s in STOP_SIGNALS:
+            signal.signal(s, signal.SIG_IGN)
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    for s in STOP_SIGNALS:
+        signal.signal(s, handler)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command in ("run", "rehearse"):
+        _stop_on_signals()
     try:
         return int(args.func(args) or 0)
     except InputError as exc:
@@ -196,9 +216,10 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("error: interrupted; everything written so far is kept", file=sys.stderr)
-        return 1
+    except KeyboardInterrupt as exc:
+        name = str(exc.args[0]) if exc.args else "Ctrl-C"
+        print(f"error: interrupted by {name}; everything written so far is kept", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

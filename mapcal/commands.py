@@ -130,17 +130,21 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
     try:
         try:
             plan = execute(config, run, rig, progress=not getattr(args, "quiet", False))
-        except RigStopped as exc:
-            raise InputError(f"{exc}; everything recorded is kept: resume with mapcal run --resume {run.path}") from None
-        t_acq = time.perf_counter() - t0
-        logged_acq = recorder.elapsed_s
-        t_cal = time.perf_counter()
-        summary = report_run(run, config, recorder)
-        t_seq = time.perf_counter()
-        sequence = _write_sequence(run, config)
-        t_seq = time.perf_counter() - t_seq
+            t_acq = time.perf_counter() - t0
+            logged_acq = recorder.elapsed_s
+            t_cal = time.perf_counter()
+            summary = report_run(run, config, recorder)
+            t_seq = time.perf_counter()
+            sequence = _write_sequence(run, config)
+            t_seq = time.perf_counter() - t_seq
+        except (RigStopped, KeyboardInterrupt) as exc:
+            from mapcal.protocol import interrupt_name
+
+            why = f"interrupted by {interrupt_name(exc)}" if isinstance(exc, KeyboardInterrupt) else str(exc)
+            raise InputError(f"{why}; everything recorded is kept: resume with mapcal run --resume {run.path}") from None
     finally:
         recorder.close()  # a stopped or interrupted run keeps a complete recording of what it did
+        getattr(rig.arm, "close", lambda: None)()  # e.g. ur_rtde's client process
     phases = {**rig.timers, "calibration_and_report": time.perf_counter() - t_cal, "total": time.perf_counter() - t0,
               "logging": recorder.elapsed_s}
     phases["setup_midplane_planning"] = t_acq - sum(rig.timers.values()) - logged_acq

@@ -7,6 +7,10 @@ the run with ``RigStopped`` (the protocol keeps everything recorded so far and t
 
 from __future__ import annotations
 
+import atexit
+import importlib.util
+import json
+import os
 import time
 from pathlib import Path
 
@@ -17,7 +21,11 @@ from mapcal.config import BackendConfig, RigConfig
 from mapcal.errors import InputError
 
 
-POLL_S = 0.004  # s between state polls during a move (the RTDE stream is 125 or 500 Hz)
+WATCH_S = 0.02  # s between the watchdog's looks at the ur_rtde process while it works on a request
+LOST_S = 2.0  # s without a new RTDE state package (or an answer) before the connection counts as lost
+CONNECT_TIMEOUT_S = 30.0  # ur_rtde's handshake, script upload and start (it waits up to 5 s for each step)
+REQUEST_TIMEOUT_S = 3.0  # a state read or a stop command
+CLOSE_S = 3.0
 
 
 def _timeout_s(distance: float, speed: float, acceleration: float) -> float:
@@ -42,132 +50,160 @@ def check_workspace(tcp_poses: np.ndarray, backend: BackendConfig) -> None:
         )
 
 
+class _Worker:
+    """The ur_rtde client process (mapcal.rtde_worker) and its watchdog: every request waits with a deadline,
+    and a dead, silent or stuck child becomes ``RigStopped("lost the connection to the UR controller at
+    HOST")`` (the child is then killed). Messages are JSON (``send_bytes``), never pickles."""
+
+    def __init__(self, host: str):
+        import multiprocessing as mp
+        import tempfile
+
+        from mapcal import rtde_worker
+
+        self.host = host
+        fd, self.log_path = tempfile.mkstemp(prefix="mapcal-ur_rtde-", suffix=".log")
+        os.close(fd)
+        ctx = mp.get_context("spawn")  # a fresh interpreter: no copy of the parent's threads or state
+        self.alive = ctx.RawValue("d", 0.0)  # CLOCK_MONOTONIC of the newest sign of life (set by the child)
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=rtde_worker.main, args=(child, host, self.alive, os.getpid(), self.log_path),
+                                name="mapcal-ur_rtde", daemon=True)
+        self.proc.start()
+        child.close()
+        self.next_id = 0
+        self.watch = False  # the heartbeat counts once connected
+        self.dead = False
+        self.keep_log = False  # an abort's output stays in log_path for the user
+
+    @property
+    def lost(self) -> str:
+        return f"lost the connection to the UR controller at {self.host}"
+
+    def request(self, op: str, timeout_s: float, **kw):
+        """Send ``op`` and return the child's ``ok`` value; RigStopped for an error reply, a dead or silent
+        child (no sign of life for ``LOST_S``), or no answer within ``timeout_s``."""
+        if self.dead:
+            raise RigStopped(self.lost)
+        self.next_id += 1
+        rid = self.next_id
+        try:
+            self.conn.send_bytes(json.dumps({"id": rid, "op": op, **kw}).encode())
+        except OSError:
+            self.kill()
+            raise RigStopped(self.lost) from None
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                ready = self.conn.poll(WATCH_S)
+                reply = json.loads(self.conn.recv_bytes()) if ready else None
+            except (EOFError, OSError):
+                reply = None
+                self.proc.join(timeout=1.0)
+            if reply is not None and reply.get("id") == rid:
+                break
+            now = time.monotonic()
+            if self.proc.exitcode is not None:
+                code = self.proc.exitcode
+                self.keep_log = code < 0
+                self.kill()
+                raise RigStopped(self.lost + (f" (the ur_rtde client aborted with signal {-code}; its output is in "
+                                              f"{self.log_path})" if code < 0 else ""))
+            if self.watch and now - self.alive.value > LOST_S:
+                self.kill()
+                raise RigStopped(f"{self.lost}: no state from it for {LOST_S:g} s")
+            if now > deadline:
+                self.kill()
+                raise RigStopped(f"{self.lost}: no answer to {op} within {timeout_s:g} s")
+        if "error" in reply:
+            if reply["error"] == "lost":
+                self.kill()
+            raise RigStopped(reply["message"])
+        return reply["ok"]
+
+    def kill(self) -> None:
+        """End the child now (SIGKILL): nothing it does can be trusted any more."""
+        self.dead = True
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.proc.join(timeout=5.0)
+        self.conn.close()
+
+    def close(self) -> None:
+        """Disconnect ur_rtde in the child and let it exit; kill it if it does not within CLOSE_S."""
+        if not self.dead:
+            try:
+                self.request("close", CLOSE_S)
+            except RigStopped:
+                pass
+            self.proc.join(timeout=CLOSE_S)
+        self.kill()
+        if not self.keep_log:
+            try:
+                os.unlink(self.log_path)
+            except OSError:
+                pass
+
+
 class RtdeArm:
-    """The UR arm through the unmodified ur_rtde client (``RTDEControlInterface`` / ``RTDEReceiveInterface``).
+    """The UR arm through the unmodified ur_rtde client (``RTDEControlInterface`` / ``RTDEReceiveInterface``),
+    which runs in a child process (mapcal.rtde_worker): this process never blocks in ur_rtde, and ur_rtde's
+    own aborts cannot take the run down. A controller that dies, goes silent or stops answering ends the run
+    with ``RigStopped`` within ``LOST_S`` (moves: within their planned duration's bound, ``_timeout_s``).
     ``settle_s``: the wait after every moveL before its pose is read and the data acquired (vibration)."""
 
     def __init__(self, backend: BackendConfig, rig: RigConfig, settle_s: float = 0.0):
-        try:
-            import rtde_control
-            import rtde_receive
-        except ImportError as exc:  # pragma: no cover - ur-rtde is a dependency
-            raise InputError(f"ur_rtde is not installed ({exc}); pip install ur-rtde") from None
+        if importlib.util.find_spec("rtde_control") is None:  # pragma: no cover - ur-rtde is a dependency
+            raise InputError("ur_rtde is not installed; pip install ur-rtde")
         self.backend = backend
         self.settle_s = float(settle_s)
-        self._connection_lost = False
+        self._worker = _Worker(backend.host)
+        atexit.register(self.close)  # also when the run ends before the protocol closes the arm
         try:
-            self._receive = rtde_receive.RTDEReceiveInterface(backend.host)
-        except RuntimeError as exc:
-            raise RigStopped(f"cannot connect to the UR controller at {backend.host}: {exc}") from None
-        try:
-            self._check_state()  # a stopped robot cannot start the control script: say why instead
-        except RigStopped:
-            self._receive.disconnect()
+            self._worker.request("connect", CONNECT_TIMEOUT_S, tcp_offset=[float(v) for v in rig.tcp_offset])
+        except BaseException:
+            self.close()
             raise
-        try:
-            self._control = rtde_control.RTDEControlInterface(backend.host)
-        except RuntimeError as exc:
-            raise RigStopped(f"cannot connect to the UR controller at {backend.host}: {exc}") from None
-        self._control.setTcp(list(rig.tcp_offset))
+        self._worker.watch = True
 
-    def _check_state(self) -> None:
-        """RigStopped if the robot is stopped, its control script has ended, or a connection is lost."""
-        lost = f"lost the connection to the UR controller at {self.backend.host}"
-        control = getattr(self, "_control", None)
-        try:
-            if self._receive.isEmergencyStopped():
-                raise RigStopped("the robot is emergency-stopped")
-            if self._receive.isProtectiveStopped():
-                raise RigStopped("the robot is protective-stopped (collision or limit); clear it on the pendant "
-                                 "(or the dashboard's 'unlock protective stop')")
-            if not self._receive.isConnected() or (control is not None and not control.isConnected()):
-                self._connection_lost = True
-                raise RigStopped(lost)
-            if control is not None and not control.isProgramRunning():
-                raise RigStopped("the ur_rtde control script is no longer running on the controller "
-                                 "(program stopped on the pendant or the dashboard?)")
-        except RigStopped:
-            raise
-        except RuntimeError as exc:
-            self._connection_lost = True
-            raise RigStopped(f"{lost}: {exc}") from None
-
-    def _move(self, what: str, start, timeout_s: float) -> None:
-        """Start an asynchronous ur_rtde move and poll until it has ended, checking the robot's state on the
-        way: a blocking ur_rtde move never returns if the connection drops mid-motion, a polled one does."""
-        self._check_state()
-        try:
-            ok = start()
-        except RuntimeError as exc:
-            self._check_state()
-            raise RigStopped(f"{what} failed: {exc}") from None
-        if ok is False:
-            self._check_state()
-            raise RigStopped(f"{what} was refused by the controller (unreachable target or a joint limit?)")
-        deadline = time.monotonic() + timeout_s
-        while True:
-            self._check_state()
-            if self._control.getAsyncOperationProgress() < 0:  # the script's move thread has ended
-                break
-            if time.monotonic() > deadline:
-                self.stop()
-                raise RigStopped(f"{what} did not finish within {timeout_s:.0f} s; the arm was stopped")
-            time.sleep(POLL_S)
-        self._fresh_state()
-        self._check_state()
-
-    def _fresh_state(self, periods: int = 3, timeout_s: float = 1.0) -> None:
-        """Wait until the receive stream has moved on ``periods`` packages past the end of a motion, so the
-        pose read next is the settled one (the two interfaces' streams can lag each other by a package)."""
-        try:
-            start = self._receive.getTimestamp()
-            deadline = time.monotonic() + timeout_s
-            while self._receive.getTimestamp() < start + periods * 0.008 and time.monotonic() < deadline:
-                time.sleep(0.002)
-        except RuntimeError as exc:
-            raise RigStopped(f"lost the connection to the UR controller at {self.backend.host}: {exc}") from None
+    def _move(self, kind: str, target, speed: float, acceleration: float, distance: float, settle_s: float = 0.0):
+        timeout_s = _timeout_s(distance, speed, acceleration)
+        self._worker.request("move", timeout_s + settle_s + 5.0, kind=kind, target=[float(v) for v in target],
+                             speed=float(speed), acceleration=float(acceleration), limit_s=timeout_s,
+                             settle_s=settle_s)
 
     def move_l(self, tcp_pose, speed: float = 0.25, acceleration: float = 1.2) -> None:
         """Linear move to ``tcp_pose`` (m, rotvec, Base) at ``speed`` m/s and ``acceleration`` m/s²."""
         check_workspace(tcp_pose, self.backend)
-        pose = [float(v) for v in tcp_pose]
-        distance = float(np.linalg.norm(np.subtract(pose[:3], self.get_actual_tcp_pose()[:3])))
-        self._move("moveL", lambda: self._control.moveL(pose, speed, acceleration, True),
-                   _timeout_s(distance, speed, acceleration))
-        if self.settle_s > 0:
-            time.sleep(self.settle_s)
-            self._check_state()
+        distance = float(np.linalg.norm(np.subtract(np.asarray(tcp_pose, float)[:3], self.get_actual_tcp_pose()[:3])))
+        self._move("moveL", tcp_pose, speed, acceleration, distance, self.settle_s)
 
     def move_j(self, q, speed: float = 1.05, acceleration: float = 1.4) -> None:
         """Joint move to ``q`` (rad) at ``speed`` rad/s and ``acceleration`` rad/s²."""
-        q = [float(v) for v in q]
         distance = float(np.abs(np.subtract(q, self.get_actual_q())).max())
-        self._move("moveJ", lambda: self._control.moveJ(q, speed, acceleration, True),
-                   _timeout_s(distance, speed, acceleration))
+        self._move("moveJ", q, speed, acceleration, distance)
+
+    def _state(self) -> dict:
+        return self._worker.request("state", REQUEST_TIMEOUT_S)
 
     def get_actual_tcp_pose(self) -> np.ndarray:
-        self._check_state()
-        return np.asarray(self._receive.getActualTCPPose(), dtype=float)
+        return np.asarray(self._state()["tcp"], dtype=float)
 
     def get_actual_q(self) -> np.ndarray:
-        self._check_state()
-        return np.asarray(self._receive.getActualQ(), dtype=float)
+        return np.asarray(self._state()["q"], dtype=float)
 
     def stop(self) -> None:
-        """Decelerate the arm (stopL); nothing to do when the connection is already lost."""
-        if getattr(self, "_connection_lost", False):
+        """Decelerate the arm (stopL), also in the middle of a move; nothing to do when the connection is lost."""
+        if self._worker.dead:
             return
         try:
-            self._control.stopL(2.0)
-        except RuntimeError:
+            self._worker.request("stop", REQUEST_TIMEOUT_S)
+        except RigStopped:
             pass
 
     def close(self) -> None:
-        for iface in (self._control, self._receive):
-            try:
-                iface.disconnect()
-            except RuntimeError:
-                pass
+        self._worker.close()
+        atexit.unregister(self.close)
 
 
 class NpzDirectoryReceiver:

@@ -253,9 +253,15 @@ def acquire_all(rig: Rig, config: Config, run: RunDirectory, plan: Plan, *, prog
     bar.close()
 
 
+def interrupt_name(exc: KeyboardInterrupt) -> str:
+    """The signal a KeyboardInterrupt stands for: "SIGTERM", "SIGHUP" (mapcal.cli's handlers) or Ctrl-C."""
+    return str(exc.args[0]) if exc.args else "Ctrl-C"
+
+
 def execute(config: Config, run: RunDirectory, rig: Rig, *, progress: bool = True) -> Plan:
     """Run (or resume) the protocol into ``run``: the midplane search and the plan are made once and stored;
-    then every missing acquisition. A stop of the rig ends the run with status 'stopped' and RigStopped."""
+    then every missing acquisition. A stop of the rig, Ctrl-C, SIGTERM or SIGHUP stops the arm and ends the run
+    with status 'stopped' and RigStopped."""
     run.discard_temporary_files()
     run.mark_complete("running")
     try:
@@ -275,12 +281,13 @@ def execute(config: Config, run: RunDirectory, rig: Rig, *, progress: bool = Tru
         acquire_all(rig, config, run, plan, progress=progress)
     except rig.stop_errors as exc:
         message = str(exc) if isinstance(exc, RigStopped) else f"protective stop: {exc}"
+        rig.arm.stop()
         run.mark_complete("stopped", message)
-        rig.arm.stop()
         raise RigStopped(message) from None
-    except KeyboardInterrupt:
-        run.mark_complete("stopped", "interrupted by the user")
-        rig.arm.stop()
-        raise
+    except KeyboardInterrupt as exc:  # Ctrl-C, and SIGTERM / SIGHUP (mapcal.cli turns them into this)
+        rig.arm.stop()  # first: the arm may be moving
+        message = f"interrupted by {interrupt_name(exc)}; the arm was stopped"
+        run.mark_complete("stopped", message)
+        raise RigStopped(message) from None
     run.mark_complete("complete")
     return plan
