@@ -105,7 +105,17 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
     from mapcal.recording import check_live_options
 
     check_live_options(config, getattr(args, "spawn", None), getattr(args, "connect", None))  # before anything moves
-    rig = make_rig(config, seed)
+    from mapcal.hardware import RigStopped
+
+    try:
+        rig = make_rig(config, seed)
+    except (RigStopped, KeyboardInterrupt) as exc:  # e.g. no controller: a resumed run is kept as it is
+        if run is None:
+            raise
+        from mapcal.protocol import interrupt_name
+
+        why = f"interrupted by {interrupt_name(exc)}" if isinstance(exc, KeyboardInterrupt) else str(exc)
+        raise InputError(f"{why}; the run is unchanged: resume with mapcal run --resume {run.path}") from None
     if getattr(args, "dry_run", False):
         return _dry_run(config, rig)
     resumed = run is not None
@@ -119,7 +129,6 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
     else:
         print(f"resuming {run.path}: {len(run.completed())} acquisitions already recorded", file=sys.stderr)
     from mapcal.fanout import FanOut
-    from mapcal.hardware import RigStopped
     from mapcal.recording import open_recorder
 
     rig.recorder = recorder = FanOut(open_recorder(run, config, rig, spawn=getattr(args, "spawn", None),

@@ -9,6 +9,10 @@ changes go through ``Controller.lock`` (an RLock), so the servers may call in fr
 
 Units follow ur_rtde: joints rad, rad/s; poses ``[x, y, z, rx, ry, rz]`` m + rotation vector in Base.
 
+An arm at rest for ``IDLE_AFTER_S`` is not simulated (its state cannot change): ticks then only run the program
+and publish, so an idle controller sleeps. Any exception in a tick becomes a protective stop ("controller fault:
+..."), and one in the running program ends the program, so clients see it; the clock keeps running.
+
 Faults (:meth:`Controller.inject`): ``protective_stop``, ``emergency_stop``, ``release_emergency_stop``,
 ``drop_connection`` (close every client connection, refuse new ones for ``refuse_s``), ``restart``. The arm's own
 :class:`~envs.arm.ProtectiveStop` (collision) and leaving ``workspace`` (a TCP box) also protective-stop.
@@ -16,6 +20,7 @@ Faults (:meth:`Controller.inject`): ``protective_stop``, ``emergency_stop``, ``r
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from dataclasses import dataclass, field
@@ -43,6 +48,8 @@ PROTECTIVE_STOP_DECELERATION = 10.0  # rad/s²: a stop category 2 brakes hard bu
 EMERGENCY_STOP_DECELERATION = JOINT_ACCEL_LIMIT
 PROGRAM_STOP_DECELERATION = 4.0  # rad/s²: stopping a program halts the arm like stopj(4)
 SPEED_HORIZON_S = 0.5  # s of speedJ planned ahead, extended every half horizon while speedJ is on
+IDLE_AFTER_S = 0.5  # s at rest (nothing moving, queued, streamed or due) after which ticks stop stepping physics
+SAFETY_FAULT = 9
 FAULTS = ("protective_stop", "emergency_stop", "release_emergency_stop", "drop_connection", "restart")
 
 
@@ -136,6 +143,10 @@ class Controller:
         self.refuse_until = 0.0  # monotonic time before which servers refuse connections
         self.tcp_offset = np.asarray(self.config.rig.tcp_offset, float)
         self.on_settled = None  # callable(arm) run when a motion has ended and nothing else is queued
+        self.on_message = None  # callable(controller time s, text) for every log message (mapcal ursim prints them)
+        self._rest_since = None  # controller time since which the arm is at rest (see IDLE_AFTER_S)
+        self._arm_fields = None  # the arm's part of the last published snapshot
+        self._last_fault = None
         self.payload = 0.0
         self.home_q = self.arm.get_actual_q().copy()
         self.motions_started = 0  # every motion the arm has begun since start-up (restarts included)
@@ -192,36 +203,72 @@ class Controller:
         next_t = time.monotonic()
         while not self._stop.is_set():
             next_t += self.tick_s
-            self.tick()
+            try:
+                self.tick()
+            except Exception as exc:  # noqa: BLE001 - never a silent freeze: the clients see a stop
+                self._fault(exc)
             delay = next_t - time.monotonic()
             if delay > 0:
                 self._stop.wait(delay)
             elif delay < -0.1:  # far behind (debugger, overloaded machine): resynchronise
                 next_t = time.monotonic()
 
+    def _fault(self, exc: Exception) -> None:
+        """An exception escaped a tick: a protective stop that names it (logged once per distinct error)."""
+        text = f"controller fault: {type(exc).__name__}: {exc}"
+        with self.lock:
+            if text != self._last_fault:
+                self._last_fault = text
+                self.message(text)
+            try:
+                if self.safety_mode != SAFETY_PROTECTIVE_STOP:
+                    self._protective_stop(text)
+                self._publish()
+            except Exception:  # noqa: BLE001 - even publishing fails: report the stop with the last arm state
+                self.program = None
+                self.safety_mode = SAFETY_FAULT
+                self._snapshot = dataclasses.replace(
+                    self._snapshot, timestamp=round(self.now() / self.tick_s) * self.tick_s, safety_mode=SAFETY_FAULT,
+                    safety_status_bits=1 << 2, runtime_state=RUNTIME_STOPPED, robot_status_bits=1, speed_scaling=0.0)
+
+    @property
+    def at_rest(self) -> bool:
+        """Nothing moving, queued, streaming (speedJ / servoJ) or due: the arm's state cannot change."""
+        return (not self.arm.is_moving and not self._queue and self._speed is None and self._servo_target is None
+                and not self._due_faults)
+
     def tick(self) -> None:
         """One control cycle: advance the arm to the current wall time, run the program, publish."""
         with self.lock:
-            elapsed = self.now() - self._sim_wall
+            now = self.now()
+            if not self.at_rest:
+                self._rest_since = None
+            elif self._rest_since is None:
+                self._rest_since = now
+            idle = self._rest_since is not None and now - self._rest_since > IDLE_AFTER_S
+            elapsed = now - self._sim_wall
             step = elapsed
-            if step > self.max_step_s:
-                self.stats.overruns += 1
-                self.stats.dropped_s += step - self.max_step_s
-                step = self.max_step_s
-            n = int(step / self.arm.dt)
-            self._sim_wall += elapsed - step + n * self.arm.dt
-            if n > 0:
-                self._advance(n * self.arm.dt)
+            if idle:
+                self._sim_wall = now  # nothing to simulate
+            else:
+                if step > self.max_step_s:
+                    self.stats.overruns += 1
+                    self.stats.dropped_s += step - self.max_step_s
+                    step = self.max_step_s
+                n = int(step / self.arm.dt)
+                self._sim_wall += elapsed - step + n * self.arm.dt
+                if n > 0:
+                    self._advance(n * self.arm.dt)
             if self.program is not None and not self.paused:
                 try:
                     keep = self.program.step(self)
-                except (UnreachableError, MotionLimitError, ProtectiveStop, ValueError) as exc:
-                    self.message(f"program error: {exc}")
+                except Exception as exc:  # noqa: BLE001 - a program error ends the program, as on a real controller
+                    self.message(f"program error: {type(exc).__name__}: {exc}")
                     keep = False
                 if not keep:
                     self._end_program()
             self.stats.ticks += 1
-            self._publish()
+            self._publish(reuse_arm=idle)
             due = [f for f in self._due_faults if f[0] <= self.now()]
             self._due_faults = [f for f in self._due_faults if f[0] > self.now()]
             due = [f for f in due if self.arm.last_motion is f[3]]  # a motion halted before its halfway: moot
@@ -335,6 +382,7 @@ class Controller:
         with self.lock:
             self.tcp_offset = np.asarray(tcp_offset, float)[:6].copy()
             set_arm_tcp(self.arm, self.tcp_offset)
+            self._arm_fields = None  # the TCP pose changes: publish it anew
 
     def forward_kinematics(self, q=None, tcp_offset=None) -> np.ndarray:
         with self.lock:
@@ -363,8 +411,13 @@ class Controller:
                 return False
             self.program, self.program_name, self.paused = program, name, False
             start = getattr(program, "start", None)
-            if start is not None:
-                start(self)
+            try:
+                if start is not None:
+                    start(self)
+            except Exception as exc:  # noqa: BLE001 - a program that fails to start is stopped, not left half-run
+                self.message(f"program {name} failed to start: {type(exc).__name__}: {exc}")
+                self._end_program()
+                return False
             self._publish()
             return True
 
@@ -421,8 +474,11 @@ class Controller:
             self.robot_mode = ROBOT_MODE_POWER_OFF
 
     def message(self, text: str) -> None:
-        self.text_messages.append((self.now(), text))
+        t = self.now()
+        self.text_messages.append((t, text))
         del self.text_messages[:-100]
+        if self.on_message is not None:
+            self.on_message(t, text)
 
     # ------------------------------------------------------------------------------------------ faults
     def add_connection_hook(self, hook) -> None:
@@ -472,6 +528,7 @@ class Controller:
                 self._end_program()
                 self.arm.reset(self.home_q)
                 self._reset_state(powered_on=True)
+                self._arm_fields = None
             else:
                 raise ValueError(f"unknown fault {fault!r}; expected one of {', '.join(FAULTS)}")
             self._publish()
@@ -499,9 +556,9 @@ class Controller:
             return RUNTIME_STOPPED
         return RUNTIME_PAUSED if self.paused else RUNTIME_PLAYING
 
-    def _publish(self) -> None:
+    def _arm_state(self, t: float) -> dict:
+        """The arm's fields of a snapshot at controller time ``t`` (speeds from the previous publication)."""
         arm = self.arm
-        t = self.now()
         q = arm.get_actual_q()
         pose = arm.get_actual_tcp_pose()
         tq = arm.get_target_q()
@@ -515,13 +572,23 @@ class Controller:
             speed[3:] = _rotvec_of(R1 @ np.linalg.inv(R0)) / dt
             tqd = (tq - self._prev_target) / dt
         self._prev_t, self._prev_pose, self._prev_target = t, pose, tq
+        return dict(actual_q=tuple(q), actual_qd=tuple(arm.get_actual_qd()), target_q=tuple(tq), target_qd=tuple(tqd),
+                    actual_TCP_pose=tuple(pose), actual_TCP_speed=tuple(speed),
+                    target_TCP_pose=tuple(arm.forward_kinematics(tq)))
+
+    def _publish(self, reuse_arm: bool = False) -> None:
+        """A new snapshot; ``reuse_arm``: the arm is idle, keep its fields from the last one (at rest, zero speed)."""
+        t = self.now()
+        if reuse_arm and self._arm_fields is not None:
+            if any(self._arm_fields["actual_TCP_speed"]) or any(self._arm_fields["target_qd"]):
+                self._arm_fields = dict(self._arm_fields, actual_TCP_speed=(0.0,) * 6, target_qd=(0.0,) * 6)
+            self._prev_t = t
+        else:
+            self._arm_fields = self._arm_state(t)
         powered = self.robot_mode not in (ROBOT_MODE_POWER_OFF,)
         running = self.robot_mode == ROBOT_MODE_RUNNING
         self._snapshot = Snapshot(
-            timestamp=round(t / self.tick_s) * self.tick_s,
-            actual_q=tuple(q), actual_qd=tuple(arm.get_actual_qd()), target_q=tuple(tq), target_qd=tuple(tqd),
-            actual_TCP_pose=tuple(pose), actual_TCP_speed=tuple(speed),
-            target_TCP_pose=tuple(arm.forward_kinematics(tq)),
+            timestamp=round(t / self.tick_s) * self.tick_s, **self._arm_fields,
             robot_mode=self.robot_mode, safety_mode=self.safety_mode, safety_status_bits=self.safety_status_bits,
             robot_status_bits=(1 if powered else 0) | (2 if self.program is not None else 0),
             runtime_state=self.runtime_state,

@@ -22,7 +22,7 @@ import threading
 import numpy as np
 
 from envs.ursim.lines import read_lines
-from envs.ursim.controller import Controller, _MotionRequest
+from envs.ursim.controller import N_REGISTERS, Controller, _MotionRequest
 
 # command numbers (ur_rtde rtde.h RobotCommand::Type; rtde_control.script process_cmd)
 MOVEJ, MOVEJ_IK, MOVEL, MOVEL_FK = 1, 2, 3, 4
@@ -42,7 +42,9 @@ STOP_SCRIPT = 255
 # commands the script's main loop treats as "realtime": processed, then "ready" at once (no "done")
 REALTIME = {24, 11, 9, 10, 6, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71}
 
-_OFFSET_RE = re.compile(r"global\s+reg_offset_(float|int)\s*=\s*(\d+)")
+_OFFSET_RE = re.compile(r"global\s+reg_offset_(float|int)\s*=\s*(-?\d+)")
+MAX_PROGRAM = 1 << 22  # bytes of one program (ur_rtde's script is about 38 kB, more with a long path)
+MAX_REG_OFFSET = 24  # ur_rtde's FLAG_UPPER_RANGE_REGISTERS; the script uses registers offset..offset+23
 _PATH_RE = re.compile(r"^\s*(movej|movel)\((p?)\[([^\]]*)\]\s*,\s*a\s*=\s*([-\d.eE+]+)\s*,\s*v\s*=\s*([-\d.eE+]+)",
                       re.M)
 
@@ -68,6 +70,10 @@ class RtdeControlProgram:
         offs = dict(_OFFSET_RE.findall(text))
         self.off_f = int(offs.get("float", 0))
         self.off_i = int(offs.get("int", 0))
+        for kind, off in (("float", self.off_f), ("int", self.off_i)):
+            if not 0 <= off <= MAX_REG_OFFSET:
+                raise ValueError(f"reg_offset_{kind} = {off} is outside 0..{MAX_REG_OFFSET} (the script's registers "
+                                 f"would lie beyond the {N_REGISTERS} the controller has)")
         self.path = parse_move_path(text)
         self.executing = False
         self.waiting = None  # a sync command in progress: callable(c) -> True when done
@@ -170,6 +176,8 @@ class RtdeControlProgram:
             self._move(c, reqs, self._ri(c, 1) == 1)
         elif cmd in (STOPL, STOPJ):
             dec = self._rf(c, 0)
+            c.message(f"{'stopL' if cmd == STOPL else 'stopJ'}({dec:g}) from the client"
+                      + (" while moving" if not c.motion_idle else ""))
             self._stop_async_move(c)
             c.halt(dec if dec > 0 else 2.0)
             if self._ri(c, 1) != 1:
@@ -245,19 +253,27 @@ class ScriptServer:
     def handle(self, conn: socket.socket, stop: threading.Event) -> None:
         lines: list[str] | None = None
         name = None
+        size = 0
         for raw in read_lines(conn, stop, bufsize=65536):
             line = raw.rstrip("\r")
             if lines is None:
                 m = _DEF_RE.match(line)
                 if m:
-                    lines, name = [line], m.group(2)
+                    lines, name, size = [line], m.group(2), len(line)
                 continue
             lines.append(line)
+            size += len(line) + 1
+            if size > MAX_PROGRAM:
+                raise ValueError(f"program {name} is longer than {MAX_PROGRAM} bytes: connection closed")
             if line.rstrip() == "end":
                 self._start("\n".join(lines) + "\n", name)
                 lines, name = None, None
 
     def _start(self, text: str, name: str) -> None:
         self.programs_received += 1
-        program = RtdeControlProgram(text) if name == "rtde_control" else OneShotProgram(text)
+        try:
+            program = RtdeControlProgram(text) if name == "rtde_control" else OneShotProgram(text)
+        except ValueError as exc:  # a real controller would stop it at its first bad register access
+            self.c.message(f"program {name} refused: {exc}")
+            return
         self.c.run_program(program, name)

@@ -12,6 +12,7 @@ own Python RTDE client). Every socket loop is bounded (0.2 s timeouts) and every
 
 from __future__ import annotations
 
+import queue
 import signal
 import socket
 import sys
@@ -184,6 +185,29 @@ def parse_fault(spec: str) -> tuple[str, int]:
     return kind, int(n)
 
 
+class _Log:
+    """The controller's log messages, printed to stdout (``ursim: [12.345 s] ...``) by a thread of their own,
+    so a reader that stops reading stdout never stalls the controller (the newest 1000 lines wait at most)."""
+
+    def __init__(self):
+        self.queue: queue.Queue = queue.Queue(maxsize=1000)
+        threading.Thread(target=self._print, name="ursim-log", daemon=True).start()
+
+    def put(self, t: float, text: str) -> None:
+        try:
+            self.queue.put_nowait(f"ursim: [{t:.3f} s] {text}")
+        except queue.Full:
+            pass
+
+    def _print(self) -> None:
+        while True:
+            line = self.queue.get()
+            try:
+                print(line, flush=True)
+            except (OSError, ValueError):
+                return
+
+
 def serve(args) -> int:
     """``mapcal ursim``: run until SIGINT/SIGTERM; returns the exit code."""
     from mapcal.config import load_config
@@ -206,6 +230,7 @@ def serve(args) -> int:
     try:
         with VirtualController(config, host=args.host, controller_version=args.controller_version, **kw) as vc:
             vc.controller.on_settled = daq
+            vc.controller.on_message = _Log().put
             for kind, n in faults:
                 vc.controller.schedule_fault(kind, n, **({"refuse_s": 1.0} if kind == "drop_connection" else {}))
             print(f"ursim: virtual UR controller {args.controller_version} on {args.host} "
