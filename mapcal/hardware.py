@@ -11,6 +11,8 @@ import atexit
 import importlib.util
 import json
 import os
+import socket
+import subprocess
 import time
 from pathlib import Path
 
@@ -26,6 +28,8 @@ LOST_S = 2.0  # s without a new RTDE state package (or an answer) before the con
 CONNECT_TIMEOUT_S = 30.0  # ur_rtde's handshake, script upload and start (it waits up to 5 s for each step)
 REQUEST_TIMEOUT_S = 3.0  # a state read or a stop command
 CLOSE_S = 3.0
+PROBE_S = 0.5  # s between the watchdog's looks at the RTDE port while ur_rtde connects
+RTDE_PORT = 30004
 
 
 def _timeout_s(distance: float, speed: float, acceleration: float) -> float:
@@ -56,25 +60,24 @@ class _Worker:
     HOST")`` (the child is then killed). Messages are JSON (``send_bytes``), never pickles."""
 
     def __init__(self, host: str):
-        import multiprocessing as mp
+        import sys
         import tempfile
-
-        from mapcal import rtde_worker
+        from multiprocessing.connection import Connection
 
         self.host = host
-        fd, self.log_path = tempfile.mkstemp(prefix="mapcal-ur_rtde-", suffix=".log")
-        os.close(fd)
-        ctx = mp.get_context("spawn")  # a fresh interpreter: no copy of the parent's threads or state
-        self.alive = ctx.RawValue("d", 0.0)  # CLOCK_MONOTONIC of the newest sign of life (set by the child)
-        self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=rtde_worker.main, args=(child, host, self.alive, os.getpid(), self.log_path),
-                                name="mapcal-ur_rtde", daemon=True)
-        self.proc.start()
-        child.close()
+        ours, theirs = socket.socketpair()
+        self.log = tempfile.TemporaryFile()  # ur_rtde's console output; read back only to explain an abort
+        package_root = str(Path(__file__).resolve().parent.parent)
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))}
+        with theirs:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "mapcal.rtde_worker", str(theirs.fileno()), host, str(os.getpid())],
+                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, stdout=self.log, stderr=self.log, env=env)
+        self.conn = Connection(ours.detach())
         self.next_id = 0
+        self.alive_at = 0.0  # CLOCK_MONOTONIC of the newest sign of life the child reported
         self.watch = False  # the heartbeat counts once connected
         self.dead = False
-        self.keep_log = False  # an abort's output stays in log_path for the user
 
     @property
     def lost(self) -> str:
@@ -93,25 +96,37 @@ class _Worker:
             self.kill()
             raise RigStopped(self.lost) from None
         deadline = time.monotonic() + timeout_s
+        next_probe = time.monotonic() + PROBE_S
+        self.alive_at = max(self.alive_at, time.monotonic())
         while True:
             try:
                 ready = self.conn.poll(WATCH_S)
                 reply = json.loads(self.conn.recv_bytes()) if ready else None
             except (EOFError, OSError):
                 reply = None
-                self.proc.join(timeout=1.0)
-            if reply is not None and reply.get("id") == rid:
-                break
+                self._wait(1.0)
+            if reply is not None:
+                if reply.get("id") == rid:
+                    break
+                if "alive" in reply:
+                    self.alive_at = max(self.alive_at, float(reply["alive"]))
             now = time.monotonic()
-            if self.proc.exitcode is not None:
-                code = self.proc.exitcode
-                self.keep_log = code < 0
+            if self.proc.poll() is not None:
+                code, why = self.proc.returncode, self._last_words()
                 self.kill()
-                raise RigStopped(self.lost + (f" (the ur_rtde client aborted with signal {-code}; its output is in "
-                                              f"{self.log_path})" if code < 0 else ""))
-            if self.watch and now - self.alive.value > LOST_S:
+                if not self.watch:
+                    raise RigStopped(f"cannot connect to the UR controller at {self.host}: the ur_rtde client "
+                                     f"process ended with status {code}{why}")
+                raise RigStopped(self.lost + (f" (the ur_rtde client aborted with signal {-code}{why})" if code < 0 else ""))
+            if self.watch and now - self.alive_at > LOST_S:
                 self.kill()
                 raise RigStopped(f"{self.lost}: no state from it for {LOST_S:g} s")
+            if not self.watch and now > next_probe:  # connecting: ur_rtde's handshake starves the heartbeat
+                problem = self._probe()
+                if problem:
+                    self.kill()
+                    raise RigStopped(f"cannot connect to the UR controller at {self.host}: {problem}")
+                next_probe = time.monotonic() + PROBE_S
             if now > deadline:
                 self.kill()
                 raise RigStopped(f"{self.lost}: no answer to {op} within {timeout_s:g} s")
@@ -121,13 +136,39 @@ class _Worker:
             raise RigStopped(reply["message"])
         return reply["ok"]
 
+    def _last_words(self) -> str:
+        """For an error message: ": " and the child's C++ exception text (its ``what():`` line) or its last line."""
+        try:
+            self.log.seek(0, os.SEEK_END)
+            self.log.seek(max(0, self.log.tell() - 8192))
+            lines = [ln.strip() for ln in self.log.read().decode("utf-8", "replace").splitlines() if ln.strip()]
+        except (OSError, ValueError):
+            return ""
+        what = [ln for ln in lines if "what():" in ln]
+        return f": {(what or lines[-1:] or [''])[0][:300]}" if lines else ""
+
+    def _probe(self) -> str:
+        """Why the controller's RTDE port refuses a connection; an empty string if it accepts (closed at once)."""
+        try:
+            socket.create_connection((self.host, RTDE_PORT), timeout=PROBE_S).close()
+        except OSError as exc:
+            return f"RTDE port {RTDE_PORT}: {exc.strerror or exc}"
+        return ""
+
     def kill(self) -> None:
         """End the child now (SIGKILL): nothing it does can be trusted any more."""
         self.dead = True
-        if self.proc.is_alive():
+        if self.proc.poll() is None:
             self.proc.kill()
-        self.proc.join(timeout=5.0)
+        self._wait(5.0)
         self.conn.close()
+        self.log.close()
+
+    def _wait(self, timeout_s: float) -> None:
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            pass
 
     def close(self) -> None:
         """Disconnect ur_rtde in the child and let it exit; kill it if it does not within CLOSE_S."""
@@ -136,13 +177,8 @@ class _Worker:
                 self.request("close", CLOSE_S)
             except RigStopped:
                 pass
-            self.proc.join(timeout=CLOSE_S)
+            self._wait(CLOSE_S)
         self.kill()
-        if not self.keep_log:
-            try:
-                os.unlink(self.log_path)
-            except OSError:
-                pass
 
 
 class RtdeArm:

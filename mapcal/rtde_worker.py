@@ -4,7 +4,9 @@ ur_rtde can block for good (a ``moveL`` whose connection drops while the command
 interpreter (an uncaught ``boost::system::system_error`` when the controller closes the connection). Here it can
 take only this process down: the parent never calls ur_rtde, it sends requests and waits with deadlines.
 
-Protocol over a ``multiprocessing`` connection, one JSON object per message (``send_bytes``; no pickle):
+Started as ``python -m mapcal.rtde_worker FD HOST PARENT_PID`` (not through ``multiprocessing``, which would
+import the user's main script again); FD is one end of a socket pair, framed as a
+``multiprocessing.connection.Connection``, one JSON object per message (``send_bytes``; no pickle):
 request ``{"id": N, "op": OP, ...}``, reply ``{"id": N, "ok": VALUE}`` or ``{"id": N, "error": KIND, "message":
 TEXT}`` with KIND ``connect`` (could not connect), ``stopped`` (protective/emergency stop, program ended,
 refused or overlong move), ``lost`` (the connection to the controller is gone). Ops:
@@ -16,10 +18,11 @@ refused or overlong move), ``lost`` (the connection to the controller is gone). 
 - ``stop``: ``stopL(2.0)`` (also accepted while a move runs: the move then ends ``stopped``);
 - ``close``: disconnect both interfaces; the process then exits.
 
-Liveness: a thread stores ``time.monotonic()`` in the shared ``alive`` value each time the receive stream has
-moved on (new timestamp, both interfaces connected), every ``HEARTBEAT_S``. The parent treats an ``alive``
-older than its limit as a lost connection, so a call stuck inside ur_rtde is noticed within that limit. When
-the parent dies the worker stops the arm and exits. The module imports only the standard library and ur_rtde.
+Liveness: while a request runs, a thread sends ``{"alive": T}`` (T: ``time.monotonic()``, the system-wide
+CLOCK_MONOTONIC) every ``HEARTBEAT_S`` in which the receive stream has moved on (new timestamp, both interfaces
+connected). The parent treats no sign of life within its limit as a lost connection, so a call stuck inside
+ur_rtde is noticed within that limit. When the parent dies the worker stops the arm and exits. The module
+imports only the standard library and ur_rtde.
 """
 
 from __future__ import annotations
@@ -27,8 +30,10 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sys
 import threading
 import time
+from multiprocessing.connection import Connection
 
 POLL_S = 0.004  # s between state polls during a move (the RTDE stream is 125 or 500 Hz)
 HEARTBEAT_S = 0.05
@@ -44,14 +49,17 @@ class Stopped(Exception):
 
 
 class Worker:
-    def __init__(self, conn, host: str, alive, parent_pid: int):
-        self.conn, self.host, self.alive, self.parent_pid = conn, host, alive, parent_pid
+    def __init__(self, conn, host: str, parent_pid: int):
+        self.conn, self.host, self.parent_pid = conn, host, parent_pid
         self.receive = self.control = None
         self.pending: list[dict] = []  # requests read during a move
+        self.busy = False  # a request is being worked on (the heartbeat runs)
+        self._send_lock = threading.Lock()
 
     # ------------------------------------------------------------------------------------ messages
     def send(self, msg: dict) -> None:
-        self.conn.send_bytes(json.dumps(msg).encode())
+        with self._send_lock:
+            self.conn.send_bytes(json.dumps(msg).encode())
 
     def recv(self) -> dict:
         return json.loads(self.conn.recv_bytes().decode())
@@ -73,12 +81,15 @@ class Worker:
                 self.disconnect()
                 self.send({"id": req["id"], "ok": None})
                 return
+            self.busy = True
             try:
                 self.send({"id": req["id"], "ok": self.handle(req)})
             except Stopped as exc:
                 self.send({"id": req["id"], "error": exc.kind, "message": str(exc)})
             except (EOFError, OSError):
                 break
+            finally:
+                self.busy = False
         self.stop_arm()  # the parent is gone: leave the arm at rest
 
     def handle(self, req: dict):
@@ -117,7 +128,6 @@ class Worker:
         except RuntimeError as exc:
             raise Stopped("connect", f"cannot connect to the UR controller at {self.host}: {exc}") from None
         self.control.setTcp([float(v) for v in tcp_offset])
-        self.alive.value = time.monotonic()
         threading.Thread(target=self.heartbeat, name="rtde-heartbeat", daemon=True).start()
 
     def heartbeat(self) -> None:
@@ -125,10 +135,10 @@ class Worker:
         while True:
             try:
                 ts = r.getTimestamp()
-                if ts != last and r.isConnected() and c.isConnected():
-                    self.alive.value = time.monotonic()
+                if ts != last and r.isConnected() and c.isConnected() and self.busy:
+                    self.send({"alive": time.monotonic()})
                 last = ts
-            except RuntimeError:
+            except (RuntimeError, OSError, AttributeError):  # disconnected, or the parent is gone
                 return
             time.sleep(HEARTBEAT_S)
 
@@ -221,20 +231,15 @@ class Worker:
         self.control = self.receive = None
 
 
-def main(conn, host: str, alive, parent_pid: int, log_path: str | None = None) -> None:
-    """The child's entry point (``multiprocessing`` spawn target). Ctrl-C and SIGHUP are ignored: a terminal
-    sends them to the whole process group, and the parent handles them by asking this process to stop the arm.
-    SIGTERM stops the arm and ends the process. ``log_path``: a file for ur_rtde's console output (and an
-    abort's), which would otherwise land in the middle of mapcal's own messages."""
+def main(argv: list[str]) -> None:
+    """``FD HOST PARENT_PID``. Ctrl-C and SIGHUP are ignored: a terminal sends them to the whole process group,
+    and the parent handles them by asking this process to stop the arm. SIGTERM stops the arm and ends the
+    process. stdout and stderr (ur_rtde's console output, an abort's) are what the parent made them: a log file."""
+    fd, host, parent_pid = int(argv[0]), argv[1], int(argv[2])
     for s in (signal.SIGINT, signal.SIGHUP):
         signal.signal(s, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _exit)
-    if log_path:
-        fd = os.open(log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
-        os.dup2(fd, 1)
-        os.dup2(fd, 2)
-        os.close(fd)
-    worker = Worker(conn, host, alive, parent_pid)
+    worker = Worker(Connection(fd), host, parent_pid)
     try:
         worker.serve()
     finally:
@@ -244,3 +249,7 @@ def main(conn, host: str, alive, parent_pid: int, log_path: str | None = None) -
 
 def _exit(signum, frame):  # noqa: ARG001
     raise SystemExit(0)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
