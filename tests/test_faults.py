@@ -198,6 +198,28 @@ def test_sigterm_stops_the_physical_arm_and_leaves_a_resumable_run(tmp_path):
     assert RunDirectory.open(run_dir).completed().tolist() == list(range(40)) and status(run_dir) == "complete"
 
 
+def test_a_frozen_controller_is_a_lost_connection(tmp_path):
+    """A controller that keeps its connections open but goes silent (SIGSTOP: no more state packages, no answers)
+    in the middle of a move: ur_rtde would wait on it; `mapcal run` ends within 5 s with the resume hint."""
+    host = "127.0.0.5"
+    cfg = config(tmp_path, host)
+    run_dir = tmp_path / "run"
+    server = Ursim(cfg, host)
+    try:
+        proc = run_process("--config", str(cfg), "--out", str(run_dir))
+        assert wait_until(lambda: (run_dir / "run.json").is_file(), 60, proc), proc.communicate()
+        time.sleep(1.0)  # the midplane search: moving
+        server.proc.send_signal(signal.SIGSTOP)
+        t = time.monotonic()
+        _, stderr = proc.communicate(timeout=30)
+        assert time.monotonic() - t < EXIT_WITHIN_S
+        assert_stopped_with_hint(proc.returncode, stderr, run_dir)
+        assert f"lost the connection to the UR controller at {host}" in stderr
+    finally:
+        server.proc.send_signal(signal.SIGCONT)
+        server.stop(signal.SIGKILL)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP])
 def test_ctrl_c_and_sighup_stop_a_rehearsal_with_the_resume_hint(tmp_path, sig):
     """Ctrl-C and SIGHUP to `mapcal rehearse` (the simulated arm) in the middle of the acquisitions: exit 2, one
