@@ -102,7 +102,7 @@ class _Worker:
             try:
                 ready = self.conn.poll(WATCH_S)
                 reply = json.loads(self.conn.recv_bytes()) if ready else None
-            except (EOFError, OSError):
+            except (EOFError, OSError, ValueError):  # the child is gone (or garbled its output: kill it below)
                 reply = None
                 self._wait(1.0)
             if reply is not None:
@@ -111,6 +111,8 @@ class _Worker:
                 if "alive" in reply:
                     self.alive_at = max(self.alive_at, float(reply["alive"]))
             now = time.monotonic()
+            if ready and reply is None and self.proc.poll() is None:
+                self.proc.kill()
             if self.proc.poll() is not None:
                 code, why = self.proc.returncode, self._last_words()
                 self.kill()

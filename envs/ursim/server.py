@@ -209,7 +209,7 @@ class _Log:
 
 
 def serve(args) -> int:
-    """``mapcal ursim``: run until SIGINT/SIGTERM; returns the exit code."""
+    """``mapcal ursim``: run until SIGINT/SIGTERM/SIGHUP; returns the exit code."""
     from mapcal.config import load_config
 
     faults = [parse_fault(spec) for spec in getattr(args, "fault", None) or []]
@@ -226,7 +226,7 @@ def serve(args) -> int:
     def on_signal(signum, frame):  # noqa: ARG001
         stop.set()
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         with VirtualController(config, host=args.host, controller_version=args.controller_version, **kw) as vc:
             vc.controller.on_settled = daq
