@@ -91,6 +91,14 @@ def wait_until(pred, timeout_s, proc=None) -> bool:
     return False
 
 
+def has_child(proc: subprocess.Popen) -> bool:
+    """Whether ``proc`` has started a process (`mapcal run`: its ur_rtde client, mapcal.rtde_worker)."""
+    try:
+        return bool(Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split())
+    except OSError:
+        return False
+
+
 def status(run_dir: Path) -> str:
     return json.loads((run_dir / "status.json").read_text())["status"]
 
@@ -133,7 +141,8 @@ def test_controller_killed_during_run_always_exits_2_then_resumes(tmp_path):
                 time.sleep(rng.uniform(0.0, 0.5))
                 phase = "after midplane"
             elif k in connect_phase:  # ur_rtde's handshake, script upload, first commands
-                time.sleep(rng.uniform(0.3, 1.5))
+                assert wait_until(lambda: has_child(proc), 60, proc), proc.communicate()  # its ur_rtde process
+                time.sleep(rng.uniform(0.0, 1.0))
                 phase = "connect"
             else:  # once this session has recorded an acquisition: mid-move, settling, or between commands
                 assert wait_until(lambda: n_done(run_dir) > before, 60, proc), proc.communicate()
