@@ -157,7 +157,7 @@ def test_controller_killed_during_run_always_exits_2_then_resumes(tmp_path):
             if proc.poll() is None:
                 proc.kill()
             server.stop(signal.SIGKILL)
-        seen.append((signal.Signals(sig).name, phase, round(elapsed, 2)))
+        seen.append((signal.Signals(sig).name, phase, round(elapsed, 2), stderr.strip().split("error: ")[-1][:80]))
         assert elapsed < EXIT_WITHIN_S, seen
         assert_stopped_with_hint(proc.returncode, stderr, run_dir)
         assert "lost the connection to the UR controller at 127.0.0.4" in stderr or phase == "connect", stderr
