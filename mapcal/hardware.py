@@ -119,7 +119,8 @@ class _Worker:
                 if not self.watch:
                     raise RigStopped(f"cannot connect to the UR controller at {self.host}: the ur_rtde client "
                                      f"process ended with status {code}{why}")
-                raise RigStopped(self.lost + (f" (the ur_rtde client aborted with signal {-code}{why})" if code < 0 else ""))
+                aborted = f" (the ur_rtde client aborted with signal {-code}{why})" if code < 0 else ""
+                raise RigStopped(self.lost + aborted)
             if self.watch and now - self.alive_at > LOST_S:
                 self.kill()
                 raise RigStopped(f"{self.lost}: no state from it for {LOST_S:g} s")
