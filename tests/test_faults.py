@@ -229,6 +229,25 @@ def test_a_frozen_controller_is_a_lost_connection(tmp_path):
         server.stop(signal.SIGKILL)
 
 
+def test_an_aborting_ur_rtde_client_cannot_take_the_run_down(tmp_path):
+    """ur_rtde aborting (SIGABRT, as its uncaught boost::system::system_error does) in the middle of a move:
+    `mapcal run` ends with exit 2, one `error:` line and the resume hint; the controller saw the arm stop."""
+    host = "127.0.0.5"
+    cfg = config(tmp_path, host)
+    run_dir = tmp_path / "run"
+    with ursim(cfg, host):
+        proc = run_process("--config", str(cfg), "--out", str(run_dir))
+        assert wait_until(lambda: (run_dir / "run.json").is_file() and has_child(proc), 60, proc), proc.communicate()
+        time.sleep(1.0)  # the midplane search: moving
+        child = int(Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()[0])
+        os.kill(child, signal.SIGABRT)
+        t = time.monotonic()
+        _, stderr = proc.communicate(timeout=30)
+        assert time.monotonic() - t < EXIT_WITHIN_S
+    assert_stopped_with_hint(proc.returncode, stderr, run_dir)
+    assert f"lost the connection to the UR controller at {host} (the ur_rtde client aborted with signal 6" in stderr
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP])
 def test_ctrl_c_and_sighup_stop_a_rehearsal_with_the_resume_hint(tmp_path, sig):
     """Ctrl-C and SIGHUP to `mapcal rehearse` (the simulated arm) in the middle of the acquisitions: exit 2, one
