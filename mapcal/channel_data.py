@@ -57,8 +57,10 @@ class ChannelData:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "ChannelData":
-        """Read and validate an NPZ; InputError for missing keys, wrong shapes, NaN, pickled objects, all-zero rf."""
-        data = load_npz(path)
+        """Read and validate an NPZ; InputError for missing keys, wrong shapes, NaN, pickled objects, all-zero rf.
+        Other members are never read; each documented one is refused above ``fileio.MAX_NPZ_MEMBER_BYTES``
+        (4 GiB) unpacked, judged from its declared size before it is inflated."""
+        data = load_npz(path, REQUIRED_KEYS + OPTIONAL_KEYS)  # only the documented keys, each size-checked
         src = repr(str(path))
         _check(data, src)
         kw = {}

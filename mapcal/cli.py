@@ -6,9 +6,45 @@ Exit status: 0 success; 2 bad input (one ``error: ...`` line on stderr, no trace
 from __future__ import annotations
 
 import argparse
+import os
+import re
 import sys
 
-from mapcal.errors import InputError
+from mapcal.errors import InputError, plain_numbers
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's one-line errors: ``error: mapcal run: argument --seed: ...`` and exit 2."""
+
+    def error(self, message):
+        self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _seed(text: str) -> int:
+    """--seed: a non-negative integer (numpy's generators take no negative seeds)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {value}")
+    return value
+
+
+def _controller_version(text: str) -> str:
+    """--controller-version: 1 to 4 dot-separated numbers whose major is 3 (CB3) or 5 (e-Series)."""
+    if not re.fullmatch(r"\d{1,6}(\.\d{1,6}){0,3}", text) or text.split(".")[0] not in ("3", "5"):
+        raise argparse.ArgumentTypeError(f"must be a UR software version like 3.15.7 (CB3) or 5.11.8 (e-Series), "
+                                         f"got {text!r}")
+    return text
+
+
+def _default_mujoco_gl() -> None:
+    """Without a display, MuJoCo's default (GLFW) cannot open a context and prints an error; take EGL (headless)
+    unless the user chose MUJOCO_GL. Runs before anything imports mujoco or dm_control."""
+    if "MUJOCO_GL" not in os.environ and sys.platform.startswith("linux") and not os.environ.get("DISPLAY") \
+            and not os.environ.get("WAYLAND_DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"
 
 
 def _cmd_calibrate(args) -> int:
@@ -30,6 +66,10 @@ def _cmd_study(args) -> int:
 
 
 def _cmd_ursim(args) -> int:
+    if args.daq_dir:
+        from mapcal.fileio import output_folder
+
+        output_folder(args.daq_dir, "--daq-dir")
     from envs.ursim import serve
 
     return serve(args)
@@ -84,13 +124,13 @@ def _add_live_options(p) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mapcal", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="mapcal", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("rehearse", help="the 125-pose protocol in simulation, then calibration and report")
     p.add_argument("--config", help="TOML config (default: configs/sim.toml)")
     p.add_argument("--out", help="run directory to write (default: runs/<timestamp>)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the run's random generator (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the run's random generator (default 0)")
     p.add_argument("--dry-run", action="store_true", help="plan and check every pose, move nothing")
     p.add_argument("--geometric", action="store_true", help="fast geometric rehearsal: no arm, no acoustics")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -101,8 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="the protocol on the backends the config names (simulated or physical arm)")
     p.add_argument("--config", help="TOML config (configs/sim.toml, configs/ur5.toml, ...)")
     p.add_argument("--out", help="run directory to write (default: runs/<timestamp>)")
-    p.add_argument("--resume", metavar="RUN_DIR", help="continue an interrupted run (its stored config and seed)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the run's random generator (default 0)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue an interrupted run with its stored config and seed "
+                   "(a --config or --seed that differs from them is refused)")
+    p.add_argument("--seed", type=_seed, default=None, help="seed of the run's random generator (default 0)")
     p.add_argument("--dry-run", action="store_true", help="plan and check every pose, move nothing")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_live_options(p)
@@ -119,11 +160,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("ursim", help="a virtual UR controller on loopback (RTDE, dashboard, script ports), backed by the simulated arm")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1, loopback only)")
-    p.add_argument("--controller-version", default="3.15.7",
+    p.add_argument("--controller-version", default="3.15.7", type=_controller_version,
                    help="software version to pose as: 3.x = CB3 (125 Hz), 5.x = e-Series (500 Hz); default 3.15.7")
     p.add_argument("--config", help="mapcal config (TOML) for the simulated rig")
     p.add_argument("--daq-dir", help="also emulate the DAQ: write one channel-data NPZ per settled motion here")
-    p.add_argument("--seed", type=int, default=0, help="seed of the simulated rig (mount error, noise)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the simulated rig (mount error, noise)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@N",
                    help="inject a fault halfway through the N-th motion (1-based); KIND: protective_stop, "
                         "emergency_stop, drop_connection (refuses reconnects for 1 s), restart; repeatable")
@@ -141,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("geometric", "acoustic"), default="geometric",
                    help="geometric: the paper's figures (default); acoustic: a few cells through synthesised channel data")
     p.add_argument("--repeats", type=int, help="draws per cell (default: [study] repeats, 20; --quick: quick_repeats)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every trial's generator (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of every trial's generator (default 0)")
     p.add_argument("--workers", type=int, help="local worker processes (default: one per core)")
     p.add_argument("--scheduler", metavar="ADDR", help="run the trials on a Dask cluster: tcp://HOST:PORT")
     p.add_argument("--scheduler-timeout", type=float, default=10.0, help="seconds to wait for the scheduler (default 10)")
@@ -183,11 +224,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    _default_mujoco_gl()
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {plain_numbers(str(exc))}", file=sys.stderr)
         return 2
     except RuntimeError as exc:
         from mapcal.hardware import RigStopped  # the rig stopped the run (no connection, protective stop, no data)

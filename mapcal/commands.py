@@ -14,7 +14,7 @@ from mapcal.calibration.geometry import transform_error
 from mapcal.calibration.observations import read_observations_csv, write_observations_csv
 from mapcal.config import load_config
 from mapcal.errors import InputError
-from mapcal.fileio import atomic_write_json, atomic_write_text
+from mapcal.fileio import atomic_write_json, atomic_write_text, output_directory, output_file
 
 
 def _observations_path(args) -> Path:
@@ -35,6 +35,8 @@ def calibrate_command(args) -> int:
         for name, fn in METHODS.items():
             print(f"{name:14s} {(fn.__doc__ or '').strip().splitlines()[0] if fn.__doc__ else ''}")
         return 0
+    if args.out:
+        output_file(args.out)
     cfg = load_config(args.config).calibration
     obs = read_observations_csv(_observations_path(args))
     result = calibrate(obs, cfg, args.method)
@@ -57,6 +59,8 @@ def _config_text(path) -> str:
 
 def rehearse_command(args) -> int:
     """The protocol in simulation (the default config, or --config naming simulated backends)."""
+    if args.out:
+        output_directory(args.out)  # a new or empty folder: an existing run is never overwritten or mixed into
     if getattr(args, "geometric", False):
         if getattr(args, "igtl", None) is not None:
             raise InputError("--igtl streams the arm's poses, and the geometric rehearsal has no arm; leave out --geometric")
@@ -71,16 +75,53 @@ def rehearse_command(args) -> int:
 def run_command(args) -> int:
     """The protocol on whatever backends the config names; --resume continues a run directory."""
     if args.resume:
-        from mapcal.config import config_from_dict
-        from mapcal.dataset import RunDirectory
-
-        run = RunDirectory.open(args.resume)
-        config = config_from_dict(run.config_json, f"{args.resume}/config.json")
+        config, run = _resume_settings(args)
         return _run(config, None, args, seed=int(run.run.get("seed") or 0), run=run)
     if not args.config:
         raise InputError("mapcal run needs --config F (configs/sim.toml or configs/ur5.toml) or --resume RUN_DIR")
+    if args.out:
+        output_directory(args.out)
     config = load_config(args.config)
-    return _run(config, _config_text(args.config), args, seed=args.seed)
+    return _run(config, _config_text(args.config), args, seed=0 if args.seed is None else args.seed)
+
+
+def _flat(doc, prefix: str = "") -> dict:
+    """{"a.b": value} for a nested dict (lists compared whole)."""
+    out = {}
+    for key, value in doc.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _resume_settings(args):
+    """The stored config of the run to resume, after checking that --config and --seed (if given) are the
+    stored ones: a resumed run continues with the settings it was made with, so a different one is refused
+    (nothing is written before this check)."""
+    from mapcal.config import config_from_dict
+    from mapcal.dataset import RunDirectory
+
+    if args.out:
+        raise InputError("--out does not go with --resume: a resumed run continues in its own directory")
+    run = RunDirectory.open(args.resume)
+    if not isinstance(run.config_json, dict):
+        raise InputError(f"{args.resume}/config.json is not a config (a JSON object); restore it from a backup")
+    config = config_from_dict(run.config_json, f"{args.resume}/config.json")
+    stored_seed = run.run.get("seed")
+    if args.seed is not None and args.seed != stored_seed:
+        raise InputError(f"--seed {args.seed} differs from the run's seed {stored_seed}; a resumed run keeps its seed: "
+                         "leave out --seed")
+    if args.config:
+        stored = _flat(config.model_dump(mode="json"))
+        given = _flat(load_config(args.config).model_dump(mode="json"))
+        differ = [k for k in stored if stored[k] != given.get(k)]
+        if differ:
+            more = f" and {len(differ) - 5} more" if len(differ) > 5 else ""
+            raise InputError(f"--config {args.config} differs from the run's stored config in {', '.join(differ[:5])}"
+                             f"{more}; a resumed run keeps its settings: leave out --config")
+    return config, run
 
 
 def _run(config, config_text, args, *, seed: int, run=None) -> int:
@@ -117,7 +158,14 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
                                   truth=rig.truth)
         print(f"run directory: {run.path}", file=sys.stderr)
     else:
-        print(f"resuming {run.path}: {len(run.completed())} acquisitions already recorded", file=sys.stderr)
+        # everything a resume reads is checked before it writes anything (no new segment, no status change)
+        recorded = run.acquisitions(rf=False)
+        midplane = run.read_json("midplane.json") if (run.path / "midplane.json").is_file() else None
+        if (run.path / "recording.json").is_file() and not isinstance(run.read_json("recording.json"), dict):
+            raise InputError(f"{str(run.path / 'recording.json')!r} is not a recording record (a JSON object); "
+                             "restore it from a backup of the run, or delete it")
+        run.lock()  # one process per run directory, from here until this process ends
+        print(f"resuming {run.path}: {len(recorded)} acquisitions already recorded", file=sys.stderr)
     from mapcal.fanout import FanOut
     from mapcal.hardware import RigStopped
     from mapcal.recording import open_recorder
@@ -125,8 +173,7 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
     rig.recorder = recorder = FanOut(open_recorder(run, config, rig, spawn=getattr(args, "spawn", None),
                                                    connect=getattr(args, "connect", None)), streamer)
     if resumed and recorder.enabled:  # this session's segment also shows what the earlier ones recorded
-        midplane = run.read_json("midplane.json") if (run.path / "midplane.json").is_file() else None
-        recorder.log_recorded(run.acquisitions(rf=False), midplane)
+        recorder.log_recorded(recorded, midplane)
     try:
         try:
             plan = execute(config, run, rig, progress=not getattr(args, "quiet", False))
@@ -147,6 +194,7 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
     phases["calibration_and_report"] -= recorder.elapsed_s - logged_acq + t_seq
     phases["sequence_file"] = t_seq
     run.write_json("timing.json", phases)
+    run.mark_complete("complete")  # only after the last file of the run
     default = summary["results"][summary["default"]]
     n_ok = int(sum(a.ok for a in run.acquisitions(rf=False)))
     print(f"{n_ok}/{len(plan.tcp_pose)} acquisitions found the element; acquisition {t_acq:.1f} s, "
@@ -207,6 +255,8 @@ def geometric_rehearsal(args) -> int:
     from mapcal.protocol import cad_image_to_tcp_mm
 
     config = load_config(args.config)
+    out = Path(args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
+    output_directory(out)
     sim, proto = config.simulation, config.protocol
     rng = np.random.default_rng(args.seed)
     cad = cad_image_to_tcp_mm(config)
@@ -220,8 +270,9 @@ def geometric_rehearsal(args) -> int:
     )
     result = calibrate(obs, config.calibration)
     elapsed = time.perf_counter() - t0
-    out = Path(args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
-    out.mkdir(parents=True, exist_ok=True)
+    from mapcal.dataset import claim_directory
+
+    lock = claim_directory(out)  # created empty and locked: a concurrent rehearsal into it is refused
     atomic_write_text(out / "config.json", config.model_dump_json(indent=2) + "\n")
     write_observations_csv(out / "observations.csv", obs)
     atomic_write_json(out / "truth.json", {"image_to_tcp": record.image_to_tcp.tolist(),
@@ -234,6 +285,7 @@ def geometric_rehearsal(args) -> int:
           f"method {result.method}, {elapsed:.2f} s")
     print(f"X error against truth: {rot_err:.3f} deg, {t_err:.3f} mm   (the CAD pose is off by {cad_rot:.2f} deg, {cad_t:.2f} mm)")
     print(f"run directory: {out}")
+    lock.release()
     return 0
 
 
@@ -246,6 +298,7 @@ def report_command(args) -> int:
 
     run = RunDirectory.open(args.run_dir)
     config = config_from_dict(run.config_json, f"{args.run_dir}/config.json")
+    run.lock()
     report_run(run, config)
     _write_sequence(run, config)
     print(f"wrote {run.path / 'report.html'}")

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import math
 import sys
+import typing
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from mapcal.errors import InputError
 
@@ -22,8 +23,38 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 
+def _is_tuple(annotation) -> bool:
+    """True for ``tuple[...]`` and ``tuple[...] | None``."""
+    if typing.get_origin(annotation) is tuple:
+        return True
+    return any(typing.get_origin(a) is tuple for a in typing.get_args(annotation))
+
+
 class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    """Every config section: unknown keys refused, strict types (``snr_db = "20"`` or ``steps = 3.0`` is an error,
+    not coerced) and every float finite (NaN and infinity refused in every field, lists and tuples included)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, strict=True, allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _lists_to_tuples(cls, data):
+        """TOML and JSON have arrays only: a list is accepted where the field is a tuple (strict mode would not)."""
+        if isinstance(data, dict):
+            fixed = {k: tuple(v) for k, v in data.items()
+                     if isinstance(v, list) and k in cls.model_fields and _is_tuple(cls.model_fields[k].annotation)}
+            if fixed:
+                data = {**data, **fixed}
+        return data
+
+
+def _check_min_max(section: str, key: str, value: tuple[float, float], *, lower: float | None = None) -> None:
+    """A (min, max) pair: min <= max, and min >= ``lower`` when given."""
+    lo, hi = value
+    if not lo <= hi:
+        raise ValueError(f"{section}.{key} must be (min, max) with min <= max, got ({lo:g}, {hi:g})")
+    if lower is not None and lo < lower:
+        raise ValueError(f"{section}.{key} must be >= {lower:g}, got ({lo:g}, {hi:g})")
 
 
 # --------------------------------------------------------------------------------------------- calibration
@@ -48,7 +79,6 @@ class CalibrationConfig(Section):
 
 
 # -------------------------------------------------------------------------------------------- acoustics
-from pydantic import model_validator  # noqa: E402  (kept with the acoustics sections)
 
 Vec3 = tuple[float, float, float]
 
@@ -237,6 +267,12 @@ class SimulationConfig(Section):
     water_temperature_error_c: float = Field(
         1.0, ge=0, le=10, description="the true water temperature is drawn within +- this of medium.temperature_c")
 
+    @model_validator(mode="after")
+    def _ranges(self):
+        _check_min_max("simulation", "mount_error_mm", self.mount_error_mm, lower=0.0)
+        _check_min_max("simulation", "mount_error_deg", self.mount_error_deg, lower=0.0)
+        return self
+
 
 class BackendConfig(Section):
     """Which arm and receiver a run drives: the only switch between rehearsal and the physical rig."""
@@ -251,6 +287,13 @@ class BackendConfig(Section):
     workspace_min_m: Vec3 = Field((0.2, -0.4, 0.1), description="every TCP target must lie in this Base box (min)")
     workspace_max_m: Vec3 = Field((0.8, 0.4, 0.7), description="every TCP target must lie in this Base box (max)")
     save_raw: bool = Field(False, description="keep every acquisition's channel data (int16) in the run directory")
+
+    @model_validator(mode="after")
+    def _box(self):
+        if not all(lo < hi for lo, hi in zip(self.workspace_min_m, self.workspace_max_m)):
+            raise ValueError(f"backend.workspace_min_m {list(self.workspace_min_m)} must be below workspace_max_m "
+                             f"{list(self.workspace_max_m)} on every axis")
+        return self
 
 
 class MidplaneConfig(Section):
@@ -419,9 +462,7 @@ class StudyConfig(Section):
             raise ValueError(f"study.n_calibration + study.n_evaluation ({self.n_calibration} + {self.n_evaluation}) must be "
                              f"<= study.n_poses ({self.n_poses})")
         for key in ("lateral_range_mm", "depth_range_mm"):
-            lo, hi = getattr(self, key)
-            if not lo <= hi:
-                raise ValueError(f"study.{key} must be (min, max) with min <= max, got ({lo}, {hi})")
+            _check_min_max("study", key, getattr(self, key))
         if self.depth_range_mm[0] <= 0:
             raise ValueError(f"study.depth_range_mm must be > 0 mm, got {self.depth_range_mm}")
         for key in ("fig7_errors_mm", "quick_fig7_errors_mm", "fig8_errors_mm"):
@@ -475,9 +516,9 @@ def load_config(path: str | Path | None = None) -> Config:
     """Load a TOML config (defaults for every key left out). ``None`` gives the defaults."""
     if path is None:
         return Config()
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"config file {str(path)!r} does not exist")
+    from mapcal.fileio import input_file
+
+    path = input_file(path, "config file")
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:

@@ -11,6 +11,7 @@ acquisitions. Temporary files are hidden (their names start with ``.``) and are 
 from __future__ import annotations
 
 import datetime as _dt
+import fcntl
 import json
 import math
 import os
@@ -39,6 +40,73 @@ _SCALAR_INT = ("index", "group", "point")
 _SCALAR_FLOAT = ("range_mm", "amplitude", "snr_db", "time_s")
 _VECTORS = {"tcp_pose": 6, "q": 6, "image_mm": 3}
 _REQUIRED_KEYS = (*_SCALAR_INT, *_VECTORS, *_SCALAR_FLOAT, "ok")
+_FILE_KEYS = (*_REQUIRED_KEYS, "rf", "rf2", "thumbnail")  # what an acquisition file may hold; nothing else is read
+
+
+LOCK_NAME = ".lock"
+
+
+class DirectoryLock:
+    """An exclusive ``fcntl.flock`` on ``FOLDER/.lock``, which holds the owner's pid. The operating system releases
+    it when the process ends, however it ends (a kill included), so a stale lock never blocks a resume."""
+
+    def __init__(self, folder: Path):
+        self.path = Path(folder) / LOCK_NAME
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)  # not inherited by child processes (PEP 446)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = _lock_owner(fd)
+            os.close(fd)
+            raise InputError(f"{str(folder)!r} is in use by another mapcal process (pid {pid}); wait for it to end "
+                             "(one process per run directory)") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self.fd = fd
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)  # closing the descriptor releases the flock
+            self.fd = None
+
+
+def _lock_owner(fd: int) -> str:
+    """The pid the lock holder wrote (it writes it right after locking: wait a moment for it)."""
+    import time
+
+    for _ in range(50):
+        text = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+        if text:
+            return text
+        time.sleep(0.01)
+    return "unknown"
+
+
+def claim_directory(path) -> DirectoryLock:
+    """Create ``path`` (or take an empty one), lock it and check, under the lock, that it holds nothing but the
+    lock file; InputError otherwise. The lock is held until released or until the process ends."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{str(path)!r} exists and is not a directory; choose another output directory")
+
+    def refuse_if_used():
+        if path.is_dir() and any(p.name != LOCK_NAME for p in path.iterdir()):
+            hint = (f"; to continue that run use --resume {str(path)!r}" if (path / "run.json").is_file()
+                    else "; choose a new or empty output directory")
+            raise InputError(f"refusing to write a run into non-empty directory {str(path)!r}{hint}")
+
+    refuse_if_used()  # before anything is created in it
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create the output directory {str(path)!r}: {exc.strerror}") from None
+    lock = DirectoryLock(path)
+    try:
+        refuse_if_used()  # again under the lock: another process may have claimed it in between
+    except InputError:
+        lock.release()
+        raise
+    return lock
 
 
 def acquisition_filename(index: int) -> str:
@@ -209,10 +277,14 @@ def _jsonable(obj):
 
 
 def _read_json_file(path: Path, what: str):
+    if path.is_dir():
+        raise InputError(f"{str(path)!r} is a directory, not a JSON file; {what or 'restore the file'}")
     if not path.is_file():
         raise InputError(f"{str(path)!r} does not exist; {what}")
     try:
         return json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(f"{str(path)!r} cannot be read ({exc.strerror})") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InputError(f"{str(path)!r} is not valid JSON ({exc}); restore it from a backup of the run") from None
 
@@ -235,7 +307,7 @@ def _n_planned(plan_json, n_planned: int | None) -> int | None:
             if isinstance(plan_json.get("acquisitions"), list):
                 n_planned = len(plan_json["acquisitions"])
     if n_planned is not None and (isinstance(n_planned, bool) or int(n_planned) != n_planned or n_planned < 0):
-        raise ValueError(f"n_planned must be a non-negative integer, got {n_planned!r}")
+        raise InputError(f"n_planned must be a non-negative integer, got {n_planned!r}")
     return None if n_planned is None else int(n_planned)
 
 
@@ -248,6 +320,18 @@ class RunDirectory:
         self.plan_json = plan_json
         self.config_json = config_json
         self.truth = truth
+        self._lock: DirectoryLock | None = None
+
+    def lock(self) -> None:
+        """Take this run directory's lock (``.lock``; held until :meth:`unlock` or the end of the process) before
+        writing to it; InputError naming the other process's pid if another process holds it. ``create`` locks."""
+        if self._lock is None:
+            self._lock = DirectoryLock(self.path)
+
+    def unlock(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
     def __repr__(self) -> str:
         return f"RunDirectory({str(self.path)!r}, n_planned={self.n_planned}, completed={len(self.completed())})"
@@ -263,12 +347,6 @@ class RunDirectory:
         plan is made later (``write_json("plan.json", plan)`` then stores it once). ``truth`` (simulation only)
         goes to truth.json. run.json is written last, so a directory without it is an interrupted ``create``."""
         path = Path(path)
-        if path.exists() and not path.is_dir():
-            raise InputError(f"{str(path)!r} exists and is not a directory; choose another output directory")
-        if path.is_dir() and any(path.iterdir()):
-            hint = (f"; to continue that run use --resume {str(path)!r}" if (path / "run.json").is_file()
-                    else "; choose a new or empty output directory")
-            raise InputError(f"refusing to write a run into non-empty directory {str(path)!r}{hint}")
         config_json, plan_json = _jsonable(config_json), _jsonable(plan_json)
         n_planned = _n_planned(plan_json, n_planned)
         seed = None if seed is None else int(seed)
@@ -282,6 +360,7 @@ class RunDirectory:
             "n_planned": n_planned,
         }
         truth = None if truth is None else _jsonable(truth)
+        lock = claim_directory(path)  # new or empty, and locked for the life of this process
         (path / ACQUISITIONS_DIR).mkdir(parents=True, exist_ok=True)
         atomic_write_text(path / "config.toml", config_toml)
         atomic_write_json(path / "config.json", config_json)
@@ -289,6 +368,7 @@ class RunDirectory:
         if truth is not None:
             atomic_write_json(path / "truth.json", truth)
         self = cls(path, run, plan_json, config_json, truth)
+        self._lock = lock
         self.mark_complete("running", "created")
         atomic_write_json(path / "run.json", run)
         return self
@@ -320,6 +400,11 @@ class RunDirectory:
         if version < 1 or run.get("version", version) != version:
             raise InputError(f"{str(path / 'run.json')!r}: format {fmt!r} and version {run.get('version')!r} "
                              "disagree; the file was edited or damaged")
+        for key in ("n_planned", "seed"):
+            value = run.get(key)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+                raise InputError(f"{str(path / 'run.json')!r}: {key} must be a non-negative integer or null, got "
+                                 f"{value!r}; the file was edited or damaged")
         need = "the run directory is incomplete; restore the file from a backup of the run"
         config_json = _read_json_file(path / "config.json", need)
         plan_json = _read_json_file(path / "plan.json", need)
@@ -390,7 +475,7 @@ class RunDirectory:
     def missing(self) -> np.ndarray:
         """Sorted planned indices not yet recorded: what a resumed run still has to acquire."""
         if self.n_planned is None:
-            raise ValueError("this run's n_planned is unknown (run.json); cannot tell which acquisitions are missing")
+            raise InputError("this run's n_planned is unknown (run.json); cannot tell which acquisitions are missing")
         return np.setdiff1d(np.arange(self.n_planned), self.completed())
 
     def record(self, acq: Acquisition) -> None:
@@ -400,7 +485,7 @@ class RunDirectory:
             raise TypeError(f"record() takes an Acquisition, got {type(acq).__name__}")
         n = self.n_planned
         if n is not None and acq.index >= n:
-            raise ValueError(f"acquisition index {acq.index} is outside the plan (n_planned = {n})")
+            raise InputError(f"acquisition index {acq.index} is outside the plan (n_planned = {n})")
         folder = self.path / ACQUISITIONS_DIR
         final = folder / acquisition_filename(acq.index)
         refused = InputError(f"acquisition {acq.index} is already recorded in {str(final)!r}; a run never repeats "
@@ -433,11 +518,11 @@ class RunDirectory:
     def _load(self, index: int, file: Path, rf: bool) -> Acquisition:
         source = f"acquisition file {str(file)!r}"
         if rf:
-            data = load_npz(file)  # reads and CRC-checks every array; InputError names the file
+            data = load_npz(file, _FILE_KEYS)  # reads and CRC-checks every array; InputError names the file
         else:
             try:
                 with np.load(file, allow_pickle=False) as z:
-                    data = {k: z[k] for k in z.files if k not in ("rf", "rf2")}
+                    data = {k: z[k] for k in z.files if k in _FILE_KEYS and k not in ("rf", "rf2")}
             except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
                 raise InputError(f"{source} is damaged or incomplete ({exc}); restore it from the original run, "
                                  f"or delete it to acquire index {index} again on --resume") from None
@@ -497,15 +582,15 @@ class RunDirectory:
         if current == plan:
             return path
         if current:
-            raise ValueError(f"{str(path)!r} already holds this run's plan; a run's plan cannot change once set "
+            raise InputError(f"{str(path)!r} already holds this run's plan; a run's plan cannot change once set "
                              "(its acquisitions are numbered by it): start a new run for a new plan")
         n = _n_planned(plan, None)
         if n is not None:
             if self.run.get("n_planned") not in (None, n):
-                raise ValueError(f"the plan has {n} acquisitions but the run was created for {self.run['n_planned']}")
+                raise InputError(f"the plan has {n} acquisitions but the run was created for {self.run['n_planned']}")
             done = self.completed()
             if done.size and done[-1] >= n:
-                raise ValueError(f"the plan has {n} acquisitions but acquisition {done[-1]} is already recorded")
+                raise InputError(f"the plan has {n} acquisitions but acquisition {done[-1]} is already recorded")
         atomic_write_json(path, plan)
         self.plan_json = plan
         if n is not None and self.run.get("n_planned") != n:

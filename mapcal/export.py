@@ -258,12 +258,18 @@ def _config_for(args, calibration_run: Path | None):
     if args.config:
         return load_config(args.config)
     if calibration_run is not None and (calibration_run / "config.json").is_file():
-        return config_from_dict(json.loads((calibration_run / "config.json").read_text()), f"{calibration_run}/config.json")
+        from mapcal.dataset import _read_json_file
+
+        doc = _read_json_file(calibration_run / "config.json", "")
+        if not isinstance(doc, dict):
+            raise InputError(f"{str(calibration_run / 'config.json')!r} is not a config (a JSON object); restore it "
+                             "from a backup of the run, or give --config F.toml")
+        return config_from_dict(doc, f"{calibration_run}/config.json")
     return Config()
 
 
 def _write(out, text: str, what: str) -> None:
-    if out:
+    if out:  # output_file() was checked before any work
         atomic_write_text(out, text)
         print(f"wrote {out}: {what}", file=sys.stderr)
     else:

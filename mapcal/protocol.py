@@ -255,7 +255,8 @@ def acquire_all(rig: Rig, config: Config, run: RunDirectory, plan: Plan, *, prog
 
 def execute(config: Config, run: RunDirectory, rig: Rig, *, progress: bool = True) -> Plan:
     """Run (or resume) the protocol into ``run``: the midplane search and the plan are made once and stored;
-    then every missing acquisition. A stop of the rig ends the run with status 'stopped' and RigStopped."""
+    then every missing acquisition. A stop of the rig ends the run with status 'stopped' and RigStopped. The
+    status stays 'running' at the end: the caller marks the run 'complete' once its last file is written."""
     run.discard_temporary_files()
     run.mark_complete("running")
     try:
@@ -282,5 +283,6 @@ def execute(config: Config, run: RunDirectory, rig: Rig, *, progress: bool = Tru
         run.mark_complete("stopped", "interrupted by the user")
         rig.arm.stop()
         raise
-    run.mark_complete("complete")
+    # 'complete' is written by the caller after the calibration and the report (the run's last files)
+    run.mark_complete("running", "every acquisition recorded; calibrating")
     return plan

@@ -75,7 +75,7 @@ def assert_same_observations(a, b):
 def test_create_open_round_trip(tmp_path):
     created = new_run(tmp_path / "runs" / "r1")
     path = created.path
-    assert sorted(p.name for p in path.iterdir()) == ["acquisitions", "config.json", "config.toml", "plan.json",
+    assert sorted(p.name for p in path.iterdir()) == [".lock", "acquisitions", "config.json", "config.toml", "plan.json",
                                                      "run.json", "status.json", "truth.json"]
     assert (path / "config.toml").read_text() == CONFIG_TOML
     run = json.loads((path / "run.json").read_text())
@@ -307,7 +307,7 @@ def test_observations_equal_their_csv_round_trip(tmp_path):
     assert_same_observations(read_observations_csv(path), rd.observations())
     elsewhere = rd.export_observations(tmp_path / "out" / "obs.csv")
     assert elsewhere.read_text() == path.read_text()
-    assert not [p for p in rd.path.iterdir() if p.name.startswith(".")]
+    assert not [p for p in rd.path.iterdir() if p.name.startswith(".") and p.name != ".lock"]
 
 
 def test_export_without_a_successful_acquisition(tmp_path):

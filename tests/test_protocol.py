@@ -212,7 +212,8 @@ def test_protective_stop_mid_run_keeps_the_data_and_resumes(tmp_path):
     run = RunDirectory.open(tmp_path / "run")
     execute(config, run, make_rig(config, seed=1), progress=False)
     assert run.completed().tolist() == list(range(40))
-    assert run.status()["status"] == "complete"
+    # 'complete' only once the calibration and the report exist (the CLI writes it after them)
+    assert run.status()["status"] == "running" and "calibrating" in run.status()["message"]
 
 
 HOST = "127.0.0.3"  # a loopback address of its own: a `mapcal ursim` or tests/test_ursim.py on 127.0.0.1 can't interfere

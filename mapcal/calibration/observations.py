@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mapcal.errors import InputError
-from mapcal.fileio import atomic_write_text
+from mapcal.fileio import atomic_write_text, input_file
 
 from .geometry import pose_to_transform
 
@@ -131,9 +131,7 @@ def _parse_cell(text: str, column: str, row: int) -> float:
 
 def read_observations_csv(path: str | os.PathLike) -> Observations:
     """Read an observations table (interfaces.md). Raises InputError naming the problem."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"observations file {str(path)!r} does not exist")
+    path = input_file(path, "observations file")
     try:
         text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError:
