@@ -231,6 +231,11 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as exc:
         print(f"error: {plain_numbers(str(exc))}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        if exc.filename is None:  # not a file-system error (sockets...): a bug or a crash, reported in full
+            raise
+        print(f"error: {exc.strerror or exc}: {exc.filename!s}", file=sys.stderr)  # e.g. a full disk
+        return 2
     except RuntimeError as exc:
         from mapcal.hardware import RigStopped  # the rig stopped the run (no connection, protective stop, no data)
 

@@ -9,9 +9,6 @@ from pathlib import Path
 
 import numpy as np
 
-from mapcal.calibration.estimators import METHODS, calibrate
-from mapcal.calibration.geometry import transform_error
-from mapcal.calibration.observations import read_observations_csv, write_observations_csv
 from mapcal.config import load_config
 from mapcal.errors import InputError
 from mapcal.fileio import atomic_write_json, atomic_write_text, output_directory, output_file
@@ -31,6 +28,9 @@ def _observations_path(args) -> Path:
 
 
 def calibrate_command(args) -> int:
+    from mapcal.calibration.estimators import METHODS, calibrate
+    from mapcal.calibration.observations import read_observations_csv
+
     if args.method == "list":
         for name, fn in METHODS.items():
             print(f"{name:14s} {(fn.__doc__ or '').strip().splitlines()[0] if fn.__doc__ else ''}")
@@ -121,7 +121,23 @@ def _resume_settings(args):
             more = f" and {len(differ) - 5} more" if len(differ) > 5 else ""
             raise InputError(f"--config {args.config} differs from the run's stored config in {', '.join(differ[:5])}"
                              f"{more}; a resumed run keeps its settings: leave out --config")
+    _check_resumable(run, lock=False)
     return config, run
+
+
+def _check_resumable(run, *, lock: bool = True):
+    """Everything a resume reads, checked before it writes anything (no new recording segment, no status
+    change): every acquisition file in full, midplane.json, plan.json, recording.json. Then (``lock``) the run's
+    lock, held until the process ends. Returns the recorded acquisitions (no channel data) and the midplane record."""
+    recorded = run.acquisitions(rf=False)
+    midplane = run.read_json("midplane.json") if (run.path / "midplane.json").exists() else None
+    for name, doc in (("midplane.json", midplane), ("plan.json", run.plan_json),
+                      ("recording.json", run.read_json("recording.json") if (run.path / "recording.json").exists() else {})):
+        if not isinstance(doc, (dict, type(None))):
+            raise InputError(f"{str(run.path / name)!r} is not a JSON object; restore it from a backup of the run")
+    if lock:
+        run.lock()  # one process per run directory, from here until this process ends
+    return recorded, midplane
 
 
 def _run(config, config_text, args, *, seed: int, run=None) -> int:
@@ -158,13 +174,7 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
                                   truth=rig.truth)
         print(f"run directory: {run.path}", file=sys.stderr)
     else:
-        # everything a resume reads is checked before it writes anything (no new segment, no status change)
-        recorded = run.acquisitions(rf=False)
-        midplane = run.read_json("midplane.json") if (run.path / "midplane.json").is_file() else None
-        if (run.path / "recording.json").is_file() and not isinstance(run.read_json("recording.json"), dict):
-            raise InputError(f"{str(run.path / 'recording.json')!r} is not a recording record (a JSON object); "
-                             "restore it from a backup of the run, or delete it")
-        run.lock()  # one process per run directory, from here until this process ends
+        recorded, midplane = _check_resumable(run)  # again, now under the lock
         print(f"resuming {run.path}: {len(recorded)} acquisitions already recorded", file=sys.stderr)
     from mapcal.fanout import FanOut
     from mapcal.hardware import RigStopped
@@ -208,6 +218,8 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
               "fCal, or Slicer with Sequences")
     entry = summary["methods"][default.method]
     if "rotation_error_deg" in entry:
+        from mapcal.calibration.geometry import transform_error
+
         cad_rot, cad_t = transform_error(np.asarray(run.truth["cad_image_to_tcp"]), np.asarray(run.truth["image_to_tcp"]))
         print(f"X error against truth: {entry['rotation_error_deg']:.3f} deg, {entry['translation_error_mm']:.3f} mm "
               f"(the CAD pose is off by {cad_rot:.2f} deg, {cad_t:.2f} mm)")
@@ -247,6 +259,9 @@ def _dry_run(config, rig) -> int:
 
 def geometric_rehearsal(args) -> int:
     """Geometric rehearsal of the 125-pose protocol (no arm, no acoustics): simulate, calibrate, compare."""
+    from mapcal.calibration.estimators import calibrate
+    from mapcal.calibration.geometry import transform_error
+    from mapcal.calibration.observations import write_observations_csv
     from mapcal.calibration.synthetic import grid_rotations, simulate
     from mapcal.plan import layout_offsets_mm
     from scipy.spatial.transform import Rotation

@@ -298,6 +298,10 @@ def export_command(args) -> int:
 
         return sequence_command(args, orientation)
     _check_suffix(args.out, {"plus": (".xml",), "slicer": (".tfm", ".txt"), "json": (".json",)}[fmt], fmt)
+    if args.out:
+        from mapcal.fileio import output_file
+
+        output_file(args.out)
     cal = read_calibration(args.source)
     geometry = _geometry(args, _config_for(args, cal.run_dir))
     image_to_probe = cal.image_to_tcp @ pixel_to_image_mm(geometry, orientation)

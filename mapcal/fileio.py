@@ -83,8 +83,13 @@ def _writable_folder(folder: Path, what: str, target: Path) -> None:
     existing = next((p for p in (folder, *folder.parents) if p.exists()), Path("."))
     if not existing.is_dir():
         raise InputError(f"{what} {str(target)!r} cannot be written: {str(existing)!r} is a file, not a directory")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise InputError(f"{what} {str(target)!r} cannot be written: no permission to write in {str(existing)!r}")
+    try:  # the real test (permissions, read-only or special file systems, root): create a file there
+        fd, probe = tempfile.mkstemp(dir=existing, prefix=".mapcal-probe.", suffix=".tmp")
+    except OSError as exc:
+        raise InputError(f"{what} {str(target)!r} cannot be written: no file can be created in {str(existing)!r} "
+                         f"({exc.strerror})") from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 def output_folder(path: str | os.PathLike, what: str) -> Path:
@@ -118,8 +123,11 @@ def output_directory(path: str | os.PathLike, what: str = "--out") -> Path:
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (temp file + fsync + rename), mode as open() would give it."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise InputError(f"cannot write {str(path)!r}: {exc.strerror or exc}") from None
     try:
         os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as f:

@@ -997,6 +997,10 @@ def segment_command(args) -> int:
     from mapcal.channel_data import ChannelData  # noqa: PLC0415
     from mapcal.fileio import atomic_write_text  # noqa: PLC0415
 
+    from mapcal.fileio import output_file  # noqa: PLC0415
+
+    if getattr(args, "out", None):
+        output_file(args.out)
     settings = load_settings(getattr(args, "config", None))
     data = ChannelData.load(args.npz)
     result = segment(data, settings)

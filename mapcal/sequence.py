@@ -157,8 +157,17 @@ def sequence_command(args, orientation: str) -> int:
         raise InputError(f"--format plus-sequence needs a run directory, and {str(source)!r} is "
                          f"{'a file' if source.exists() else 'missing'}")
     run = RunDirectory.open(source)
+    out = args.out
+    if out and Path(out).resolve() == (run.path / "run.mha").resolve():
+        out = None  # the run's own run.mha, the default
+    if out:
+        from mapcal.fileio import output_file
+
+        output_file(out)
     config = config_from_dict(run.config_json, f"{source}/config.json")
-    info = write_run_sequence(run, config, args.out, orientation=orientation)
+    if out is None:
+        run.lock()  # RUN_DIR/run.mha is the run's own file: not while another process writes the run
+    info = write_run_sequence(run, config, out, orientation=orientation)
     print(f"wrote {info['path']}: {info['n_frames']} frames ({info['n_images']} with an image), "
           f"{'with' if info['calibrated'] else 'without'} the calibration, {info['bytes'] / 1e6:.1f} MB", file=sys.stderr)
     return 0

@@ -116,6 +116,13 @@ def check_pure_translations(obs: Observations, tol_deg: float = PURE_TRANSLATION
         )
 
 
+#: largest |value| accepted in an image column (mm) and a TCP rotation-vector component (rad): anything larger is
+#: not a measurement (1e300 would overflow the estimators' arithmetic)
+MAX_IMAGE_MM = 1e4
+MAX_ROTVEC_RAD = 100.0
+MAX_ID = 2**53  # pose and point ids are integers of magnitude below 2^53 (exact in float64 and int64)
+
+
 def _parse_cell(text: str, column: str, row: int) -> float:
     text = text.strip()
     if text == "":
@@ -165,6 +172,22 @@ def read_observations_csv(path: str | os.PathLike) -> Observations:
         if np.any(values[c] != np.round(values[c])):
             row = int(np.flatnonzero(values[c] != np.round(values[c]))[0]) + 2
             raise InputError(f"row {row}, column {c!r} must be an integer id")
+        if np.any(np.abs(values[c]) >= MAX_ID):
+            row = int(np.flatnonzero(np.abs(values[c]) >= MAX_ID)[0]) + 2
+            raise InputError(f"row {row}, column {c!r}: id {r_cell(rows, header, row, c)} is too large; ids must be "
+                             f"integers of magnitude below 2^53")
+    for c in (*IMAGE_COLUMNS, "range_mm"):
+        big = np.abs(np.nan_to_num(values[c])) > MAX_IMAGE_MM
+        if big.any():
+            row = int(np.flatnonzero(big)[0]) + 2
+            raise InputError(f"row {row}, column {c!r}: {r_cell(rows, header, row, c)} mm is beyond "
+                             f"{MAX_IMAGE_MM:g} mm; image positions are in mm from the probe")
+    for c in TCP_COLUMNS[3:]:
+        big = np.abs(values[c]) > MAX_ROTVEC_RAD
+        if big.any():
+            row = int(np.flatnonzero(big)[0]) + 2
+            raise InputError(f"row {row}, column {c!r}: {r_cell(rows, header, row, c)} is not a rotation-vector "
+                             f"component in radians (|value| <= {MAX_ROTVEC_RAD:g})")
     image = np.stack([values[c] for c in IMAGE_COLUMNS], axis=1)
     partial = np.isnan(image[:, 1:]).any(axis=1)
     no_range = partial & np.isnan(values["range_mm"])
@@ -177,7 +200,26 @@ def read_observations_csv(path: str | os.PathLike) -> Observations:
     if np.any(np.abs(tcp[:, :3]) > 10.0):
         row = int(np.flatnonzero(np.abs(tcp[:, :3]).max(axis=1) > 10.0)[0]) + 2
         raise InputError(f"row {row}: TCP position over 10 m; tcp_x, tcp_y, tcp_z are in metres, not mm")
+    _refuse_duplicates(values, path)
     return Observations.build(values["pose"], values["point"], tcp, image, values["range_mm"])
+
+
+def r_cell(rows: list, header: list, row: int, column: str) -> str:
+    """The text of ``column`` in table row ``row`` (1-based, header = 1), as the user wrote it."""
+    return rows[row - 2][header.index(column)].strip()
+
+
+def _refuse_duplicates(values: dict, path: Path) -> None:
+    """InputError for two rows with the same pose, point and values: a copied row would count one measurement
+    twice (and shrink the reported SDs by 1/sqrt(2)). A repeated measurement has its own values and is kept."""
+    table = np.stack([values[c] for c in ALL_COLUMNS], axis=1)
+    _, first, counts = np.unique(np.nan_to_num(table, nan=np.inf), axis=0, return_index=True, return_counts=True)
+    if np.any(counts > 1):
+        dup = np.sort(first[counts > 1])[0]
+        same = np.flatnonzero((np.nan_to_num(table, nan=np.inf) == np.nan_to_num(table[dup], nan=np.inf)).all(axis=1))
+        raise InputError(f"{str(path)!r}: rows {same[0] + 2} and {same[1] + 2} are identical (pose "
+                         f"{int(values['pose'][dup])}, point {int(values['point'][dup])}, same TCP pose and image "
+                         "values); a duplicated row counts one measurement twice: delete the copy")
 
 
 def observations_to_csv_text(obs: Observations) -> str:
