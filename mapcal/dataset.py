@@ -46,12 +46,20 @@ _FILE_KEYS = (*_REQUIRED_KEYS, "rf", "rf2", "thumbnail")  # what an acquisition 
 LOCK_NAME = ".lock"
 
 
+_HELD: dict[str, list] = {}  # real path of a locked folder -> [descriptor, holders in this process]
+
+
 class DirectoryLock:
     """An exclusive ``fcntl.flock`` on ``FOLDER/.lock``, which holds the owner's pid. The operating system releases
-    it when the process ends, however it ends (a kill included), so a stale lock never blocks a resume."""
+    it when the process ends, however it ends (a kill included), so a stale lock never blocks a resume. It keeps
+    other *processes* out; within one process (library use, tests calling the CLI's main) it is shared."""
 
     def __init__(self, folder: Path):
         self.path = Path(folder) / LOCK_NAME
+        self.key = os.path.realpath(folder)
+        if self.key in _HELD:
+            _HELD[self.key][1] += 1
+            return
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)  # not inherited by child processes (PEP 446)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -62,12 +70,16 @@ class DirectoryLock:
                              "(one process per run directory)") from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        self.fd = fd
+        _HELD[self.key] = [fd, 1]
 
     def release(self) -> None:
-        if self.fd is not None:
-            os.close(self.fd)  # closing the descriptor releases the flock
-            self.fd = None
+        key, self.key = self.key, None
+        entry = _HELD.get(key) if key is not None else None
+        if entry is not None:
+            entry[1] -= 1
+            if entry[1] == 0:
+                os.close(entry[0])  # closing the descriptor releases the flock
+                del _HELD[key]
 
 
 def _lock_owner(fd: int) -> str:
