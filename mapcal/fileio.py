@@ -214,6 +214,8 @@ def load_npz(path: str | os.PathLike, keys=None, *, limit: int = MAX_NPZ_MEMBER_
                 _member_size(z, members[k], source, limit)
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in wanted}
+    except InputError:
+        raise
     except ValueError as exc:
         if "pickle" in str(exc).lower():
             raise InputError(f"{source} holds pickled objects; save plain numeric arrays only") from None

@@ -240,7 +240,7 @@ CASES = [
     ("npz-npy-file", lambda d: np.save(d / "x.npy", np.zeros(3)) or (d / "x.npy").rename(d / "cd.npz"),
      ["segment", "cd.npz"], "not an NPZ file"),
     ("npz-pickled-objects", lambda d: write_npz(d / "cd.npz", rf=np.array([{"a": 1}], dtype=object)),
-     ["segment", "cd.npz"], "pickled objects"),
+     ["segment", "cd.npz"], "holds Python objects"),
     ("npz-missing-key", lambda d: write_npz(d / "cd.npz", sos=None), ["segment", "cd.npz"], "missing key"),
     ("npz-nan-rf", lambda d: write_npz(d / "cd.npz", rf=np.full((1, 8, 256), np.nan)), ["segment", "cd.npz"], "NaN"),
     ("npz-rf-2d", lambda d: write_npz(d / "cd.npz", rf=np.ones((8, 256), np.int16)), ["segment", "cd.npz"], "shape"),
