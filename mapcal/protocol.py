@@ -279,6 +279,10 @@ def execute(config: Config, run: RunDirectory, rig: Rig, *, progress: bool = Tru
         run.mark_complete("stopped", message)
         rig.arm.stop()
         raise RigStopped(message) from None
+    except InputError as exc:  # e.g. no signal in the midplane search: the run says why it stopped
+        run.mark_complete("stopped", str(exc))
+        rig.arm.stop()
+        raise
     except KeyboardInterrupt:
         run.mark_complete("stopped", "interrupted by the user")
         rig.arm.stop()
