@@ -259,6 +259,9 @@ def _dry_run(config, rig) -> int:
 
 def geometric_rehearsal(args) -> int:
     """Geometric rehearsal of the 125-pose protocol (no arm, no acoustics): simulate, calibrate, compare."""
+    config = load_config(args.config)  # bad input first, before the heavy imports
+    out = Path(args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
+    output_directory(out)
     from mapcal.calibration.estimators import calibrate
     from mapcal.calibration.geometry import transform_error
     from mapcal.calibration.observations import write_observations_csv
@@ -269,9 +272,6 @@ def geometric_rehearsal(args) -> int:
     from envs.scene import random_mount_error
     from mapcal.protocol import cad_image_to_tcp_mm
 
-    config = load_config(args.config)
-    out = Path(args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
-    output_directory(out)
     sim, proto = config.simulation, config.protocol
     rng = np.random.default_rng(args.seed)
     cad = cad_image_to_tcp_mm(config)

@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 
 from mapcal import __version__
-from mapcal.calibration.observations import Observations, write_observations_csv
 from mapcal.errors import InputError
 from mapcal.fileio import atomic_save_npz, atomic_write_json, atomic_write_text, load_npz
 
@@ -549,10 +548,12 @@ class RunDirectory:
         A damaged file raises InputError naming it; nothing is skipped."""
         return [self._load(i, file, rf) for i, file in self._files()]
 
-    def observations(self, include_failed: bool = False) -> Observations:
+    def observations(self, include_failed: bool = False) -> "Observations":
         """The observations table (interfaces.md) of the ok acquisitions, in index order: pose = group, point,
         TCP pose, image_mm (NaN where unknown), range_mm. ``include_failed`` also keeps the rows without an
         arrival (all-NaN image; not valid for the CSV table)."""
+        from mapcal.calibration.observations import Observations  # scipy: only when needed
+
         rows = [a for a in self.acquisitions(rf=False) if a.ok or include_failed]
         return Observations.build(
             [a.group for a in rows], [a.point for a in rows],
@@ -568,6 +569,8 @@ class RunDirectory:
         if len(obs) == 0:
             raise InputError(f"run {str(self.path)!r} has no successful acquisition ({len(self.completed())} "
                              "recorded); there is no observations table to write")
+        from mapcal.calibration.observations import write_observations_csv
+
         path = self.path / "observations.csv" if path is None else Path(path)
         write_observations_csv(path, obs)
         return path

@@ -407,7 +407,7 @@ def test_channel_data_reads_only_the_documented_keys(tmp_path):
 
 
 # ---------------------------------------------------------------------- one process per run directory
-SMALL = "[protocol]\nsteps = 2\n"
+SMALL = "[protocol]\nsteps = 2\nn_points = 4\n[midplane]\nextra_lateral_mm = []\n"  # 32 acquisitions
 
 
 def _wait_for(predicate, timeout_s: float) -> None:
@@ -419,7 +419,7 @@ def _wait_for(predicate, timeout_s: float) -> None:
 
 @pytest.fixture(scope="module")
 def locked_run(tmp_path_factory):
-    """A real 40-acquisition run (simulation), started without MUJOCO_GL or a display, and what three other
+    """A real 32-acquisition run (simulation), started without MUJOCO_GL or a display, and what three other
     processes got while it was running: a resume, a geometric rehearsal into it and a report of it."""
     d = tmp_path_factory.mktemp("lock")
     (d / "small.toml").write_text(SMALL)
@@ -462,7 +462,7 @@ def test_the_run_completes_after_its_last_file_with_one_file_mode_and_no_glfw_er
     assert first.returncode == 0, stderr
     assert "GLFW" not in stderr and "error" not in stderr.lower(), stderr
     status = json.loads((run / "status.json").read_text())
-    assert status["status"] == "complete" and status["n_completed"] == 40
+    assert status["status"] == "complete" and status["n_completed"] == status["n_planned"] == 32
     # status.json is written after every other file of the run (the recording is closed before it, too)
     last = max(p.stat().st_mtime_ns for p in run.iterdir() if p.is_file() and p.name not in ("status.json", ".lock"))
     assert (run / "status.json").stat().st_mtime_ns >= last
@@ -494,7 +494,7 @@ def test_two_concurrent_resumes_one_is_refused_and_the_other_completes(locked_ru
     (loser,) = [r for r in results if r[3] == 2]
     assert loser[2].count("\n") == 1 and f"pid {winner[0]}" in loser[2], loser[2]
     assert json.loads((run / "status.json").read_text())["status"] == "complete"
-    assert len(RunDirectory.open(run).completed()) == 40
+    assert len(RunDirectory.open(run).completed()) == 32
     assert sorted(p.name for p in run.glob("*.rrd")) == ["run-resume-1.rrd", "run.rrd"]
     from rerun.chunk import RrdReader
 
