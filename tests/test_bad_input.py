@@ -183,6 +183,9 @@ CASES = [
     ("config-workspace-inverted", lambda d: toml(d, "[backend]\nworkspace_min_m = [0.8, 0.4, 0.7]\n"
                                                     "workspace_max_m = [0.2, -0.4, 0.1]\n"),
      ["run", "--config", "c.toml", "--out", "o", "--quiet"], "workspace_min_m"),
+    ("config-workspace-excludes-the-plan", lambda d: toml(d, "[protocol]\nsteps = 2\n[backend]\n"
+                                                             "workspace_max_m = [0.45, 0.4, 0.7]\n"),
+     ["run", "--config", "c.toml", "--dry-run"], "outside the workspace box [[0.2, -0.4, 0.1], [0.45, 0.4, 0.7]] m"),
     ("config-vector-length", lambda d: toml(d, "[rig]\nelement_m = [0.5, 0.0]\n"), G + ["--config", "c.toml", "--out", "o"],
      "rig.element_m"),
     ("config-out-of-range", lambda d: toml(d, "[protocol]\nstep_deg = -5\n"), G + ["--config", "c.toml", "--out", "o"],
