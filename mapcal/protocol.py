@@ -261,7 +261,8 @@ def interrupt_name(exc: KeyboardInterrupt) -> str:
 def execute(config: Config, run: RunDirectory, rig: Rig, *, progress: bool = True) -> Plan:
     """Run (or resume) the protocol into ``run``: the midplane search and the plan are made once and stored;
     then every missing acquisition. A stop of the rig, Ctrl-C, SIGTERM or SIGHUP stops the arm and ends the run
-    with status 'stopped' and RigStopped."""
+    with status 'stopped' and RigStopped. The status stays 'running' at the end: the caller marks the run
+    'complete' once its last file is written."""
     run.discard_temporary_files()
     run.mark_complete("running")
     try:
@@ -289,5 +290,10 @@ def execute(config: Config, run: RunDirectory, rig: Rig, *, progress: bool = Tru
         message = f"interrupted by {interrupt_name(exc)}; the arm was stopped"
         run.mark_complete("stopped", message)
         raise RigStopped(message) from None
-    run.mark_complete("complete")
+    except InputError as exc:  # e.g. no signal in the midplane search: the run says why it stopped
+        rig.arm.stop()
+        run.mark_complete("stopped", str(exc))
+        raise
+    # 'complete' is written by the caller after the calibration and the report (the run's last files)
+    run.mark_complete("running", "every acquisition recorded; calibrating")
     return plan
