@@ -3,8 +3,10 @@
 
 - ``ml``: joint maximum-likelihood fit of X and the element position to every acquisition (default);
 - ``base-aligned``: closed form from the virtual phantom's Base-aligned axes;
-- ``paper``: the paper's pipeline (per-pose registration, invariant roll recovery by consecutive pairs,
-  Tsai-Lenz AX=XB over all pairs);
+- ``paper``: the paper's pipeline with eq. 14 as printed (per-pose registration, invariant roll recovery by
+  consecutive pairs, Tsai-Lenz AX=XB over all pairs);
+- ``paper-code``: the authors' published code (paper_code.py: rolls fitted jointly over all pose pairs, then
+  their AX=XB least squares over all pairs), started from mapcal's star estimate;
 - ``tsai``, ``park``, ``daniilidis``, ``horaud``, ``andreff``: per-pose registration (star invariant recovery
   for linear arrays), then that AX=XB solver over all pose pairs;
 - ``bxp``: the paper's BXp baseline for virtual point 0 alone (``bxp_per_point`` gives every point).
@@ -24,6 +26,7 @@ from .geometry import apply, make_transform
 from .invariants import recover_rolls
 from .model import MeasurementSet, residuals, update
 from .observations import Observations, check_pure_translations
+from .paper_code import paper_code
 from .registration import pose_groups, register_partial, register_points, roll_from_midplane, roll_transform
 
 MIN_POSE_GROUPS = 3
@@ -324,7 +327,7 @@ def _handeye_method(name: str, pairing: str = "star", label: str | None = None):
 
     estimator.__name__ = label or name
     estimator.__doc__ = (
-        "The paper's pipeline: per-pose registration, rolls from invariants by consecutive pairs, Tsai-Lenz."
+        "The paper's eq. 14 as printed (Zhang et al. 2018): rolls from consecutive pose pairs, then Tsai-Lenz."
         if pairing == "chain"
         else f"Per-pose registration (rolls from invariants), then {name} AX=XB over all pose pairs."
     )
@@ -389,6 +392,7 @@ METHODS = {
     "ml": joint_ml,
     "base-aligned": base_aligned,
     "paper": _handeye_method("tsai", pairing="chain", label="paper"),
+    "paper-code": paper_code,
     **{name: _handeye_method(name) for name in HANDEYE_METHODS},
     "bxp": bxp,
 }

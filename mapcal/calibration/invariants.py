@@ -26,19 +26,18 @@ def _cost(ref_to_partial: np.ndarray, theta_b: np.ndarray, d_b: np.ndarray, roll
     return (theta_a - theta_b[..., None]) ** 2 + ((d_a - d_b[..., None]) / LEVER_MM) ** 2
 
 
-def _golden_refine(ref_to_partial, theta_b, d_b, centre, half_width, iterations=48):
-    """Vectorised golden-section refinement of rolls ``centre (..., R)`` within ``+-half_width``."""
-    lo, hi = centre - half_width, centre + half_width
-    g = (np.sqrt(5) - 1) / 2
-    a, b = hi - g * (hi - lo), lo + g * (hi - lo)
-    fa, fb = _cost(ref_to_partial, theta_b, d_b, a), _cost(ref_to_partial, theta_b, d_b, b)
-    for _ in range(iterations):
-        left = fa < fb
-        hi = np.where(left, b, hi)
-        lo = np.where(left, lo, a)
-        a, b = hi - g * (hi - lo), lo + g * (hi - lo)
-        fa, fb = _cost(ref_to_partial, theta_b, d_b, a), _cost(ref_to_partial, theta_b, d_b, b)
-    best = (lo + hi) / 2
+def _grid_refine(ref_to_partial, theta_b, d_b, centre, half_width, levels=8, points=33):
+    """Vectorised refinement of rolls ``centre (..., R)`` within ``+-half_width``: ``levels`` nested grids of
+    ``points`` rolls, each spanning two steps of the previous one (final step ``half_width * (2/(points-1))**levels``;
+    one cost evaluation per level, where a golden-section search needs two per step)."""
+    best = centre
+    offsets = np.linspace(-1.0, 1.0, points)
+    width = half_width
+    for _ in range(levels):
+        trial = best[..., None] + width * offsets  # (..., R, points)
+        cost = _cost(ref_to_partial[..., None, :, :], theta_b[..., None], d_b[..., None], trial)
+        best = np.take_along_axis(trial, np.argmin(cost, axis=-1)[..., None], -1)[..., 0]
+        width = 2 * width / (points - 1)
     return best, _cost(ref_to_partial, theta_b, d_b, best)
 
 
@@ -49,7 +48,7 @@ def _candidates(ref_to_partial, theta_b, d_b, n_keep=4):
     is_min = (cost <= np.roll(cost, 1, axis=-1)) & (cost <= np.roll(cost, -1, axis=-1))
     ranked = np.argsort(np.where(is_min, cost, np.inf), axis=-1)[..., :n_keep]
     start = grid[ranked]
-    roll, c = _golden_refine(ref_to_partial, theta_b, d_b, start, 2 * np.pi / GRID_POINTS)
+    roll, c = _grid_refine(ref_to_partial, theta_b, d_b, start, 2 * np.pi / GRID_POINTS)
     valid = np.take_along_axis(is_min, ranked, axis=-1)
     c = np.where(valid, c, np.inf)
     order = np.argsort(c, axis=-1)

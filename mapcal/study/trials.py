@@ -40,7 +40,7 @@ from mapcal.config import CalibrationConfig, NoiseModel, StudyConfig
 
 SWEEPS = ("fig7", "fig8", "table1", "acoustic")  # sweep_id = index
 FIG7_METHODS = ("bxp", "ml")
-FIG8_METHODS = ("paper", "tsai", "base-aligned", "ml")
+FIG8_METHODS = ("paper", "paper-code", "tsai", "base-aligned", "ml")
 TABLE1_METHODS = ("paper", "tsai", "base-aligned", "ml")
 METRICS = ("accuracy_mm", "accuracy_abs_mm", "precision_mm", "rotation_error_deg", "translation_error_mm",
            "internal_precision_mm", "external_precision_mm")
