@@ -397,8 +397,10 @@ class StudyConfig(Section):
     fig8_scales: list[float] = Field([1.0, 2.0, 3.0], min_length=1, max_length=20, description="phantom scale")
     fig8_errors_mm: list[float] = Field([0.5, 1.0], min_length=1, max_length=20, description="Fig 8: each error "
                                         "(segmentation, then out-of-plane) alone at these SDs")
-    segmentation_distribution: Literal["normal", "uniform"] = Field(
-        "normal", description="segmentation error: N(0, s) as the paper states, or U[0, s) as its authors' code draws")
+    segmentation_distribution: list[Literal["normal", "uniform"]] = Field(
+        ["normal", "uniform"], min_length=1, max_length=2,
+        description="segmentation error distributions, a sweep dimension of Figs 7-8: N(0, s) as the paper states, "
+                    "U[0, s) as its authors' code draws (one name or a list)")
     noise_floor_mm: float = Field(1e-3, gt=0, le=1, description="smallest SD the estimators' noise model and the "
                                   "bound use (for an error-free axis)")
     bound_draws: int = Field(256, ge=8, le=100000, description="X errors drawn from the Cramer-Rao covariance to "
@@ -413,8 +415,15 @@ class StudyConfig(Section):
                                          "SNR at the reference depth (acquisition.snr_db)")
     acoustic_repeats: int = Field(3, ge=1, le=10000, description="acoustic mode: draws per cell (--quick: 1)")
 
+    @field_validator("segmentation_distribution", mode="before")
+    @classmethod
+    def _one_or_more(cls, value):
+        return [value] if isinstance(value, str) else value
+
     @model_validator(mode="after")
     def _consistent(self):
+        if len(set(self.segmentation_distribution)) != len(self.segmentation_distribution):
+            raise ValueError(f"study.segmentation_distribution lists a distribution twice: {self.segmentation_distribution}")
         if self.n_calibration + self.n_evaluation > self.n_poses:
             raise ValueError(f"study.n_calibration + study.n_evaluation ({self.n_calibration} + {self.n_evaluation}) must be "
                              f"<= study.n_poses ({self.n_poses})")

@@ -112,7 +112,7 @@ def authors_axxb(base_to_tcp: np.ndarray, image_to_phantom: np.ndarray, start_im
 def paper_code_poses(obs, cfg, roll_start: Callable | None = None):
     """(groups, image_to_phantom (G, 4, 4)) with the linear array's rolls from the all-pairs joint fit.
 
-    ``roll_start(group_ids (G,), partial (G, 4, 4)) -> (G,)`` replaces the star start (evaluation code only:
+    ``roll_start(groups (registration.PoseGroups), partial (G, 4, 4)) -> (G,)`` replaces the star start (evaluation code only:
     the study uses it to measure what a start at the true rolls changes)."""
     from . import estimators as est
     from .registration import pose_groups, register_partial
@@ -130,7 +130,7 @@ def paper_code_poses(obs, cfg, roll_start: Callable | None = None):
     if roll_start is None:
         start = recover_rolls(partial, g.base_to_tcp, ref, ref_roll, pairing="star")
     else:
-        start = np.asarray(roll_start(g.ids, partial), dtype=float)
+        start = np.asarray(roll_start(g, partial), dtype=float)
     rolls = joint_rolls(partial, g.base_to_tcp, ref, ref_roll, start)
     return g, partial @ roll_transform(rolls)
 

@@ -20,7 +20,7 @@ from mapcal.fileio import atomic_write_json, atomic_write_text
 from .trials import METRICS, SWEEPS, trial
 
 KEY_COLUMNS = ("study", "cell_id", "repeat", "seed")
-PARAM_COLUMNS = ("array", "n_points", "scale", "phantom_mm", "seg_mm", "oop_mm", "snr_db")
+PARAM_COLUMNS = ("distribution", "array", "n_points", "scale", "phantom_mm", "seg_mm", "oop_mm", "snr_db")
 CSV_COLUMNS = (*KEY_COLUMNS, *PARAM_COLUMNS, "method", "ok", *METRICS, "n_rows", "n_3d_rows",
                "segmentation_rms_mm", "error")
 FLUSH_S = 2.0  # rewrite trials.csv at most this often while trials finish
@@ -38,13 +38,19 @@ def build_specs(config: Config, *, mode: str = "geometric", quick: bool = False,
     if repeats is None:
         repeats = (1 if quick else cfg.acoustic_repeats) if mode == "acoustic" else (cfg.quick_repeats if quick else cfg.repeats)
     base = {"seed": int(seed), "config": cfg.model_dump(mode="json")}
+    fig7_errors = cfg.quick_fig7_errors_mm if quick else cfg.fig7_errors_mm
+    # the distribution is the outermost dimension; cells without segmentation error (where it does not matter) are
+    # run once, under the first distribution
+    first = cfg.segmentation_distribution[0]
     cells: dict[str, list[dict]] = {
-        "fig7": [{"seg_mm": s, "oop_mm": o} for s in (cfg.quick_fig7_errors_mm if quick else cfg.fig7_errors_mm)
-                 for o in (cfg.quick_fig7_errors_mm if quick else cfg.fig7_errors_mm)],
-        "fig8": [{"n_points": n, "scale": sc, "phantom_mm": cfg.spacing_mm * sc, "seg_mm": e if kind == "seg" else 0.0,
-                  "oop_mm": e if kind == "oop" else 0.0}
-                 for kind in ("seg", "oop") for e in cfg.fig8_errors_mm for n in cfg.fig8_points for sc in cfg.fig8_scales],
-        "table1": [{"phantom_mm": cfg.table1_spacing_mm, "seg_mm": cfg.table1_noise_mm, "oop_mm": cfg.table1_midplane_mm}],
+        "fig7": [{"distribution": d, "seg_mm": s, "oop_mm": o} for d in cfg.segmentation_distribution
+                 for s in fig7_errors for o in fig7_errors if d == first or s > 0],
+        "fig8": [{"distribution": d, "n_points": n, "scale": sc, "phantom_mm": cfg.spacing_mm * sc,
+                  "seg_mm": e if kind == "seg" else 0.0, "oop_mm": e if kind == "oop" else 0.0}
+                 for d in cfg.segmentation_distribution for kind in ("seg", "oop") for e in cfg.fig8_errors_mm
+                 for n in cfg.fig8_points for sc in cfg.fig8_scales if d == first or (kind == "seg" and e > 0)],
+        "table1": [{"distribution": "normal", "phantom_mm": cfg.table1_spacing_mm, "seg_mm": cfg.table1_noise_mm,
+                    "oop_mm": cfg.table1_midplane_mm}],
         "acoustic": [{"array": a, "snr_db": snr} for a in cfg.acoustic_arrays for snr in cfg.acoustic_snr_db],
     }
     specs = []

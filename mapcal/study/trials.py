@@ -18,6 +18,14 @@ docs/study/summary.md):
 - ``acoustic``: as ``table1`` but every image measurement comes from synthesised channel data and mapcal's
   segmentation (envs/acoustics.py, mapcal/segmentation.py).
 
+Segmentation errors are drawn N(0, s) (the paper's text) or U[0, s) (its authors' code), the cell's
+``distribution``. U[0, s) has mean s/2: the joint ML is told it (its input has the known mean subtracted, its
+noise model SD s/sqrt(12)); ``ml-misspecified`` is the ML on the raw data. The bound row is Gaussian only: with
+uniform errors the support of the data depends on X, the Cramér-Rao regularity conditions fail, and an
+estimator can beat the Gaussian bound of the same variance, so no bound row is given there.
+``paper-code-truth`` (fig8 segmentation cells) is ``paper-code`` with its roll fit started at the true rolls, as
+the authors' code starts it: evaluation code measuring what that start changes.
+
 Accuracy and precision follow the paper's eq. 16-17 on the held-out poses' first point, reconstructed from its
 error-free image position (as the authors' code does), so both measure X's error only; ``accuracy_abs_mm`` is
 the authors' code's variant (mean of |error| per axis).
@@ -35,13 +43,15 @@ from mapcal.calibration.estimators import bxp_point, calibrate
 from mapcal.calibration.geometry import apply, make_transform, transform_error
 from mapcal.calibration.metrics import accuracy, point_precision, precision, reconstruct_in_base
 from mapcal.calibration.observations import Observations
+from mapcal.calibration.paper_code import paper_code
 from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm, random_image_to_tcp, simulate
 from mapcal.config import CalibrationConfig, NoiseModel, StudyConfig
 
 SWEEPS = ("fig7", "fig8", "table1", "acoustic")  # sweep_id = index
 FIG7_METHODS = ("bxp", "ml")
-FIG8_METHODS = ("paper", "paper-code", "tsai", "base-aligned", "ml")
-TABLE1_METHODS = ("paper", "tsai", "base-aligned", "ml")
+FIG8_METHODS = ("paper", "paper-code", "tsai", "base-aligned")  # then ml (and ml-misspecified), below
+TABLE1_METHODS = ("paper", "paper-code", "tsai", "base-aligned", "ml")
+DISTRIBUTIONS = ("normal", "uniform")
 METRICS = ("accuracy_mm", "accuracy_abs_mm", "precision_mm", "rotation_error_deg", "translation_error_mm",
            "internal_precision_mm", "external_precision_mm")
 
@@ -72,6 +82,31 @@ def _segmentation_error(rng, sd_mm: float, shape, distribution: str) -> np.ndarr
 def _model_sd(sd_mm: float, distribution: str, floor_mm: float) -> float:
     """The SD an estimator's noise model (and the bound) uses for an error of magnitude ``sd_mm``."""
     return max(sd_mm / np.sqrt(12.0) if distribution == "uniform" else sd_mm, floor_mm)
+
+
+def _error_mean(sd_mm: float, distribution: str) -> float:
+    """The mean (mm) of a segmentation error of magnitude ``sd_mm``: s/2 for U[0, s), else 0."""
+    return sd_mm / 2 if distribution == "uniform" else 0.0
+
+
+def _ml_rows(obs_cal, obs_cal_ml, ccfg, score, mean_mm: float) -> list[dict]:
+    """The joint ML on the data with the known error mean removed, and (where the mean is not 0) on the raw
+    data (``ml-misspecified``)."""
+    rows = [_attempt("ml", lambda: calibrate(obs_cal_ml, ccfg, "ml").image_to_tcp, score)]
+    if mean_mm:
+        rows.append(_attempt("ml-misspecified", lambda: calibrate(obs_cal, ccfg, "ml").image_to_tcp, score))
+    return rows
+
+
+def true_rolls(truth_x: np.ndarray, element_mm: np.ndarray):
+    """``roll_start`` for ``paper_code`` (evaluation only): the roll about image x that takes each group's
+    partial pose to its true pose ``T(-c) T_base_tcp X``."""
+    def start(groups, partial):
+        true = groups.base_to_tcp @ truth_x
+        true[:, :3, 3] -= element_mm
+        rel = np.swapaxes(partial[:, :3, :3], 1, 2) @ true[:, :3, :3]
+        return Rotation.from_matrix(rel).as_rotvec()[:, 0]
+    return start
 
 
 # --------------------------------------------------------------------------------------- the paper's set-up
@@ -163,49 +198,65 @@ def _fig7(spec: dict, cfg: StudyConfig) -> list[dict]:
     """BXp (paper Fig. 7): one point, in the midplane at every pose; lateral and axial get segmentation error,
     elevation the out-of-plane error (the paper's additive error model)."""
     rng, bound_rng = trial_rngs(spec)
-    seg, oop = float(spec["seg_mm"]), float(spec["oop_mm"])
+    seg, oop, dist = float(spec["seg_mm"]), float(spec["oop_mm"]), spec.get("distribution", "normal")
     x_true = random_image_to_tcp(rng)
-    obs, truth = paper_data(cfg, x_true, np.zeros((1, 3)), rng, array="biplane")
-    image = obs.image_mm.copy()
-    image[:, :2] += _segmentation_error(rng, seg, (len(obs), 2), cfg.segmentation_distribution)
-    image[:, 2] += rng.normal(scale=oop, size=len(obs))
-    obs = Observations.build(obs.pose, obs.point, obs.tcp_pose, image)
+    obs0, truth = paper_data(cfg, x_true, np.zeros((1, 3)), rng, array="biplane")
+    err = _segmentation_error(rng, seg, (len(obs0), 2), dist)
+    oop_err = rng.normal(scale=oop, size=len(obs0))
+
+    def measured(mean_mm):
+        image = obs0.image_mm.copy()
+        image[:, :2] += err - mean_mm
+        image[:, 2] += oop_err
+        return Observations.build(obs0.pose, obs0.point, obs0.tcp_pose, image)
+
+    mean = _error_mean(seg, dist)
+    obs, obs_ml = measured(0.0), measured(mean)
     cal, ev = split_poses(rng, cfg.n_poses, cfg.n_calibration, cfg.n_evaluation)
-    s = _model_sd(seg, cfg.segmentation_distribution, cfg.noise_floor_mm)
+    s = _model_sd(seg, dist, cfg.noise_floor_mm)
     noise = NoiseModel(lateral_mm=s, axial_mm=s, range_mm=s, elevation_mm=max(oop, cfg.noise_floor_mm),
                        midplane_mm=max(oop, cfg.noise_floor_mm))
     ccfg = CalibrationConfig(noise=noise)
-    obs_cal = obs.select_poses(cal)
+    obs_cal, obs_cal_ml = obs.select_poses(cal), obs_ml.select_poses(cal)
     m = np.isin(obs.pose, ev)
     score = Scorer(x_true, truth.element_in_base_mm, obs.base_to_tcp_mm[m], truth.image_mm[m])
     rows = [_attempt("bxp", lambda: bxp_point(obs_cal, ccfg, 0).image_to_tcp, score),
-            _attempt("ml", lambda: calibrate(obs_cal, ccfg, "ml").image_to_tcp, score)]
-    return rows + [_bound_row(obs_cal, noise, score, bound_rng, cfg.bound_draws)]
+            *_ml_rows(obs_cal, obs_cal_ml, ccfg, score, mean)]
+    return rows + ([_bound_row(obs_cal, noise, score, bound_rng, cfg.bound_draws)] if dist == "normal" else [])
 
 
 def _fig8(spec: dict, cfg: StudyConfig) -> list[dict]:
     """AX=XB with a linear array (paper Fig. 8): lateral and range get segmentation error; pose 0's point 0 is
     placed by a midplane search off by the out-of-plane error and reported with elevation 0."""
     rng, bound_rng = trial_rngs(spec)
-    seg, oop = float(spec["seg_mm"]), float(spec["oop_mm"])
+    seg, oop, dist = float(spec["seg_mm"]), float(spec["oop_mm"]), spec.get("distribution", "normal")
     x_true = random_image_to_tcp(rng)
     model = phantom_model_mm(int(spec["n_points"]), float(spec["scale"]), cfg.spacing_mm)
-    obs, truth = paper_data(cfg, x_true, model, rng, array="linear", midplane_mm=oop)
-    err = _segmentation_error(rng, seg, (len(obs), 2), cfg.segmentation_distribution)
-    image, rng_mm = obs.image_mm.copy(), obs.range_mm + err[:, 1]
-    image[:, 0] += err[:, 0]
-    mid = obs.midplane
-    image[mid, 1] = rng_mm[mid]  # a midplane row reports axial = range, elevation 0
-    obs = Observations.build(obs.pose, obs.point, obs.tcp_pose, image, rng_mm)
+    obs0, truth = paper_data(cfg, x_true, model, rng, array="linear", midplane_mm=oop)
+    err = _segmentation_error(rng, seg, (len(obs0), 2), dist)
+    mid = obs0.midplane
+
+    def measured(mean_mm):
+        image, rng_mm = obs0.image_mm.copy(), obs0.range_mm + err[:, 1] - mean_mm
+        image[:, 0] += err[:, 0] - mean_mm
+        image[mid, 1] = rng_mm[mid]  # a midplane row reports axial = range, elevation 0
+        return Observations.build(obs0.pose, obs0.point, obs0.tcp_pose, image, rng_mm)
+
+    mean = _error_mean(seg, dist)
+    obs, obs_ml = measured(0.0), measured(mean)
     cal, ev = split_poses(rng, cfg.n_poses, cfg.n_calibration, cfg.n_evaluation)
-    s = _model_sd(seg, cfg.segmentation_distribution, cfg.noise_floor_mm)
+    s = _model_sd(seg, dist, cfg.noise_floor_mm)
     noise = NoiseModel(lateral_mm=s, axial_mm=s, elevation_mm=s, range_mm=s, midplane_mm=max(oop, cfg.noise_floor_mm))
     ccfg = CalibrationConfig(noise=noise)
-    obs_cal = obs.select_poses(cal)
+    obs_cal, obs_cal_ml = obs.select_poses(cal), obs_ml.select_poses(cal)
     m = np.isin(obs.pose, ev) & (obs.point == 0)
     score = Scorer(x_true, truth.element_in_base_mm, obs.base_to_tcp_mm[m], truth.image_mm[m])
     rows = [_attempt(name, lambda name=name: calibrate(obs_cal, ccfg, name).image_to_tcp, score) for name in FIG8_METHODS]
-    return rows + [_bound_row(obs_cal, noise, score, bound_rng, cfg.bound_draws)]
+    if seg > 0:  # evaluation only: the authors' start at the true rolls
+        start = true_rolls(x_true, truth.element_in_base_mm)
+        rows.append(_attempt("paper-code-truth", lambda: paper_code(obs_cal, ccfg, start).image_to_tcp, score))
+    rows += _ml_rows(obs_cal, obs_cal_ml, ccfg, score, mean)
+    return rows + ([_bound_row(obs_cal, noise, score, bound_rng, cfg.bound_draws)] if dist == "normal" else [])
 
 
 def _table1_data(cfg: StudyConfig, rng, noise: NoiseModel):
