@@ -123,3 +123,152 @@ def test_quick_run_writes_every_output_and_resumes(tmp_path, capsys):
     assert main([*argv, "--seed", "5"]) == 2  # other settings in the same folder: refused, nothing lost
     assert "other settings" in capsys.readouterr().err
     assert (out / "trials.csv").read_text() == first
+
+
+# ------------------------------------------------------------------------ paper-code on paper-like tables
+def _paper_like_table(seed: int):
+    """The study's Fig. 8 generator: random orientations N(0, 40°) per axis, 12 points over 15 mm, N(0, 0.5 mm)
+    on lateral and range, one midplane row (pose 0, point 0), 60 calibration poses."""
+    from mapcal.calibration.observations import Observations
+    from mapcal.calibration.synthetic import random_image_to_tcp
+    from mapcal.study.trials import paper_data, phantom_model_mm
+
+    cfg = config_from_dict({"study": {"n_poses": 60, "n_calibration": 59, "n_evaluation": 1}}).study
+    rng = np.random.default_rng(seed)
+    x = random_image_to_tcp(rng)
+    obs, _ = paper_data(cfg, x, phantom_model_mm(12, 3.0, cfg.spacing_mm), rng, array="linear")
+    err = rng.normal(scale=0.5, size=(len(obs), 2))
+    image, range_mm = obs.image_mm.copy(), obs.range_mm + err[:, 1]
+    image[:, 0] += err[:, 0]
+    image[obs.midplane, 1] = range_mm[obs.midplane]
+    assert obs.midplane.sum() == 1 and len(np.unique(obs.pose)) == 60
+    return Observations.build(obs.pose, obs.point, obs.tcp_pose, image, range_mm), x
+
+
+def test_paper_code_and_ml_on_paper_like_linear_tables():
+    from mapcal.calibration.estimators import calibrate
+    from mapcal.calibration.metrics import target_registration_error
+    from mapcal.config import CalibrationConfig, NoiseModel
+
+    ccfg = CalibrationConfig(noise=NoiseModel(lateral_mm=0.5, axial_mm=0.5, elevation_mm=0.5, range_mm=0.5, midplane_mm=0.05))
+    tre = {"paper-code": [], "ml": [], "paper": []}
+    for seed in range(8):
+        obs, x = _paper_like_table(seed)
+        for method in tre:
+            tre[method].append(target_registration_error(calibrate(obs, ccfg, method).image_to_tcp, x)["centre"])
+    mean = {m: float(np.mean(v)) for m, v in tre.items()}
+    assert mean["paper-code"] < 0.6 and mean["ml"] < 0.2, mean
+    assert mean["paper"] > mean["paper-code"], mean  # the all-pairs fit is what the consecutive-pair chain is not
+
+
+def test_paper_code_start_at_the_true_rolls_is_evaluation_only_and_reaches_the_same_fit():
+    from mapcal.calibration.paper_code import paper_code
+    from mapcal.config import CalibrationConfig, NoiseModel
+    cfg = tiny_config().study.model_dump(mode="json")
+    rows = trial({"study": "fig8", "seed": 2, "cell_id": 0, "repeat": 0, "n_points": 12, "scale": 3.0, "seg_mm": 0.5,
+                  "oop_mm": 0.0, "distribution": "normal", "config": cfg})["rows"]
+    by = {r["method"]: r for r in rows}
+    assert by["paper-code"]["ok"] == 1 and by["paper-code-truth"]["ok"] == 1
+    assert abs(by["paper-code"]["accuracy_mm"] - by["paper-code-truth"]["accuracy_mm"]) < 0.05
+    obs, _ = _paper_like_table(3)
+    ccfg = CalibrationConfig(noise=NoiseModel())
+    seen = {}
+
+    def start(groups, partial):
+        seen["n"] = len(groups.ids)
+        return np.zeros(len(groups.ids))  # a poor start: far from the star estimate
+
+    a = paper_code(obs, ccfg, start).image_to_tcp
+    b = paper_code(obs, ccfg).image_to_tcp
+    assert seen["n"] == 60  # the hook replaced the star start for every registrable group
+    assert np.all(np.isfinite(a)) and np.all(np.isfinite(b))
+
+
+# ---------------------------------------------------------------------------------- uniform segmentation error
+def test_uniform_cells_model_the_mean_and_have_no_bound_row():
+    cfg = tiny_config().study.model_dump(mode="json")
+    spec = {"study": "fig8", "seed": 0, "cell_id": 0, "repeat": 0, "n_points": 8, "scale": 3.0, "seg_mm": 1.0, "oop_mm": 0.0,
+            "config": cfg}
+    uni = {r["method"]: r for r in trial({**spec, "distribution": "uniform"})["rows"]}
+    nor = {r["method"]: r for r in trial({**spec, "distribution": "normal"})["rows"]}
+    assert "bound" in nor and "bound" not in uni and "ml-misspecified" not in nor
+    assert uni["ml"]["ok"] == 1 and uni["ml-misspecified"]["ok"] == 1
+    # the mean s/2 = 0.5 mm on lateral and range biases X when not modelled, and not when it is
+    assert uni["ml-misspecified"]["accuracy_mm"] > 0.2 > uni["ml"]["accuracy_mm"]
+    specs = build_specs(config_from_dict({"study": {**TINY, "segmentation_distribution": ["normal", "uniform"]}}))
+    cells = {(s["study"], s.get("distribution"), s["seg_mm"], s["oop_mm"]) for s in specs}
+    assert ("fig8", "uniform", 1.0, 0.0) in cells and ("fig7", "uniform", 1.0, 0.0) in cells
+    assert not any(d == "uniform" and seg == 0 for _, d, seg, _ in cells)  # error-free cells run once
+    with pytest.raises(InputError, match="segmentation_distribution"):
+        config_from_dict({"study": {"segmentation_distribution": "laplace"}})
+
+
+# ------------------------------------------------------------------------ claims regenerated from trials.csv
+def _synthetic_trials(tmp_path):
+    """A small trials.csv with chosen numbers: paper-code is submillimetre at 0.5 mm under N(0, s) only, paper
+    nowhere; BXp and the ML as given."""
+    rows = []
+
+    def add(study, method, repeat, acc, dist="normal", **cell):
+        rows.append({"study": study, "cell_id": 0, "repeat": repeat, "seed": 0, "method": method, "ok": 1,
+                     "distribution": dist, "accuracy_mm": acc, "accuracy_abs_mm": acc, "precision_mm": acc,
+                     "rotation_error_deg": acc, "translation_error_mm": acc, **cell})
+
+    for dist in ("normal", "uniform"):
+        for n in (8, 12):
+            for scale in (1.0, 3.0):
+                cell = dict(n_points=n, scale=scale, phantom_mm=5.0 * scale)
+                for e in (0.5, 1.0):
+                    for r in range(2):
+                        pc = (0.3 if r == 0 else 0.5) if (dist == "normal" and e == 0.5) else 1.5 + r
+                        add("fig8", "paper-code", r, pc, dist, seg_mm=e, oop_mm=0.0, **cell)
+                        add("fig8", "paper", r, 3.0 + r, dist, seg_mm=e, oop_mm=0.0, **cell)
+                        add("fig8", "ml", r, 0.05 * e, dist, seg_mm=e, oop_mm=0.0, **cell)
+                        if dist == "normal":
+                            for m in ("paper-code", "paper", "ml"):
+                                add("fig8", m, r, 0.2 * e, dist, seg_mm=0.0, oop_mm=e, **cell)
+        for s in (0.0, 0.5, 1.0):
+            for o in (0.0, 0.5, 1.0):
+                if s == 0 and dist == "uniform":
+                    continue
+                for r in range(2):
+                    add("fig7", "bxp", r, 0.1 * s + 0.05 * o + 0.01 * r, dist, seg_mm=s, oop_mm=o)
+                    add("fig7", "ml", r, 0.05 * s + 0.02 * o, dist, seg_mm=s, oop_mm=o)
+    by_key = {}
+    for i, row in enumerate(rows):
+        row["cell_id"] = i  # one row per key is enough here
+        by_key[spec_key(row)] = [{c: "" if row.get(c) is None else str(row.get(c)) for c in CSV_COLUMNS}]
+    path = tmp_path / "trials.csv"
+    path.write_text(csv_text(by_key))
+    return path
+
+
+def test_summary_claims_are_regenerated_from_trials_csv(tmp_path):
+    from mapcal.study.report import write_outputs
+
+    path = _synthetic_trials(tmp_path)
+    rows = read_trials_csv(path)
+    write_outputs(tmp_path, rows, tiny_config().study, {"command": "test", "n_trials": len(rows)})
+    summary = (tmp_path / "summary.md").read_text()
+    # every cell's mean from the csv itself
+    vals = [float(r["accuracy_mm"]) for r in rows if r["study"] == "fig8" and r["method"] == "paper-code"
+            and r["distribution"] == "normal" and r["seg_mm"] == "0.5" and r["n_points"] == "12" and r["scale"] == "3.0"]
+    assert len(vals) == 2
+    cell = f"12 pts/15 mm {np.mean(vals):.3f}"
+    assert cell == "12 pts/15 mm 0.400"
+    line = next(s for s in summary.splitlines() if s.startswith("- N(0, s), *paper-code: the authors' all-pairs fit*:")
+                and "at 0.5 mm" in s)
+    assert "**reproduces**" in line and cell in line
+    uni = next(s for s in summary.splitlines() if s.startswith("- U[0, s), *paper-code: the authors' all-pairs fit*:")
+               and "at 0.5 mm" in s)
+    assert "**does not reproduce**" in uni and "12 pts/15 mm 2.000" in uni
+    row1 = next(s for s in summary.splitlines() if s.startswith("| 1 |"))
+    assert "| does not (both) | N(0, s): reproduces, U[0, s): does not |" in row1
+    assert "- Reproduces with the authors' all-pairs fit, not with eq. 14 as printed: 1 (" in summary
+    assert "with N(0, s) only)" in summary.split("- Reproduces with the authors' all-pairs fit")[1].splitlines()[0]
+    bxp = np.mean([float(r["accuracy_mm"]) for r in rows if r["study"] == "fig7" and r["method"] == "bxp"
+                   and r["seg_mm"] == "0.0" and r["oop_mm"] == "1.0"])
+    assert f"accuracy {bxp:.3f} mm" in summary
+    assert "truth" not in summary.split("## What was simulated")[0].replace("paper-code-truth", "")
+    # the Fig. 8 cell table carries the same means
+    assert "| N(0, s) | segmentation | 0.5 | 12 pts × 15 mm | 3.500 | 0.400 |" in (tmp_path / "fig8.md").read_text()

@@ -574,7 +574,7 @@ def beyond(t: Table) -> list[str]:
                          if np.isfinite(v).any())
         line = (f"- Fig. 8, segmentation error {DIST[dist]} ({len(cells)} cells, with the out-of-plane ones): mapcal's joint ML "
                 f"is submillimetre in {n_ml_sub} of {len(cells)}; mean accuracy relative to the ML's: {text}")
-        if bound:
+        if np.isfinite(bound).any():
             b = np.array(bound)
             line += (f"; in the cells with segmentation error the ML's accuracy is {np.nanmin(b):.2f}–{np.nanmax(b):.2f}× the "
                      f"bound's (median {np.nanmedian(b):.2f})")
@@ -600,7 +600,7 @@ def beyond(t: Table) -> list[str]:
         line = (f"- Fig. 7, segmentation error {DIST[dist]}: on the same one-point data, BXp's mean accuracy is "
                 f"{np.nanmin(gain):.2f}–{np.nanmax(gain):.2f}× the joint ML's (median {np.nanmedian(gain):.2f}; the ML weights "
                 "lateral/axial and elevation by their SDs, BXp treats them alike)")
-        if dist == "normal":
+        if dist == "normal" and "bound" in t.methods("fig7"):
             bnd = [t.mean("fig7", "ml", "accuracy_mm", **kw(s, o)) / t.mean("fig7", "bound", "accuracy_mm", **kw(s, o))
                    for s in seg for o in oop if s > 0 and o > 0]
             line += f"; with both errors present the ML's is {np.nanmin(bnd):.2f}–{np.nanmax(bnd):.2f}× the bound's (median {np.nanmedian(bnd):.2f})"
