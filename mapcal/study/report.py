@@ -52,12 +52,15 @@ class Table:
 
     def __init__(self, rows: list[dict]):
         self.rows = rows
+        self._by: dict[tuple[str, str], list[dict]] = {}
+        for r in rows:
+            self._by.setdefault((r["study"], r["method"]), []).append(r)
 
     def values(self, study: str, method: str, metric: str, array: str | None = None, distribution: str | None = None,
                **cell) -> np.ndarray:
         out = []
-        for r in self.rows:
-            if r["study"] != study or r["method"] != method or (array is not None and r["array"] != array):
+        for r in self._by.get((study, method), ()):
+            if array is not None and r["array"] != array:
                 continue
             if distribution is not None and _dist(r) != distribution and _num(r["seg_mm"]) > 0:
                 continue
@@ -86,7 +89,7 @@ class Table:
         return [d for d in ("normal", "uniform") if d in found]
 
     def methods(self, study: str) -> set[str]:
-        return {r["method"] for r in self.rows if r["study"] == study}
+        return {m for s, m in self._by if s == study}
 
     def errors(self, study: str, method: str) -> list[str]:
         return sorted({r["error"] for r in self.rows if r["study"] == study and r["method"] == method and r["ok"] != "1"})
