@@ -272,3 +272,14 @@ def test_summary_claims_are_regenerated_from_trials_csv(tmp_path):
     assert "truth" not in summary.split("## What was simulated")[0].replace("paper-code-truth", "")
     # the Fig. 8 cell table carries the same means
     assert "| N(0, s) | segmentation | 0.5 | 12 pts × 15 mm | 3.500 | 0.400 |" in (tmp_path / "fig8.md").read_text()
+
+
+def test_readme_quotes_the_study_verdicts_word_for_word():
+    from pathlib import Path
+
+    from mapcal.study.report import verdict_block
+
+    root = Path(__file__).resolve().parent.parent
+    block = verdict_block((root / "docs" / "study" / "summary.md").read_text(encoding="utf-8"))
+    assert "Reproduces with eq. 14 as printed" in block and "| 1 |" in block
+    assert block in (root / "README.md").read_text(encoding="utf-8")

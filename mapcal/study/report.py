@@ -669,6 +669,12 @@ VERDICT_INTRO = ("Verdicts with the paper's eq. 16 accuracy (the norm of the mea
                  "authors' code draws.\n")
 
 
+def verdict_block(summary: str) -> str:
+    """The "What reproduces" section of a summary.md (without its heading): the words README quotes."""
+    start = summary.index("## What reproduces\n") + len("## What reproduces\n")
+    return summary[start:summary.index("\n## ", start)].strip() + "\n"
+
+
 def write_outputs(out: Path, rows: list[dict], study_cfg, meta: dict) -> dict:
     """Write the PNGs, fig8.md/.csv, table1.md/.csv, acoustic.md and summary.md for ``rows``; returns the paths
     written. Every number and verdict in summary.md is computed here from ``rows`` (trials.csv)."""
