@@ -646,8 +646,8 @@ CHOICES = """\
 - A planar phantom (4 points) leaves the linear array's partial registration with a two-fold mirror
   ambiguity (lateral and range are the same for the array's axis and its mirror image in the phantom's
   plane), so per-pose registration refuses it: `paper`, `paper-code`, `tsai` and `base-aligned` have no result
-  there (the authors' code starts each registration at the true pose, which picks the right branch); the joint ML
-  needs no per-pose registration.
+  there (the authors' code starts each registration at the true pose, `initV` from `subA`, which no calibration
+  can do); the joint ML needs no per-pose registration.
 - The estimators' noise model is the cell's error SDs (floored at {floor:g} mm for an error-free axis); with
   U[0, s) errors the joint ML (`ml`) is given the mean s/2 (subtracted from its input) and the SD s/√12;
   `ml-misspecified` is the same fit on the raw data. The Cramér–Rao bound row (Gaussian errors only) scores
