@@ -13,8 +13,11 @@ What the code does, and what this module does the same way:
   ``R_{AY} R_{YB}^T`` and the translation difference ``t_{AY} - t_{YB}`` (mm), unweighted.
 
 What differs, because a real calibration has no truth: the code starts the roll fit at the true roll offsets
-(``initV2 = [0 x(2:eposes)]``, ``x`` from ``partA * inv(subA)``) and the AX=XB fit at 5 random points; here the
-rolls start at mapcal's star estimate (``invariants.recover_rolls``) and X at Tsai-Lenz over all pairs. The
+(``initV2 = [0 x(2:eposes)]``, ``x`` from ``partA * inv(subA)``), each per-pose registration
+(``funRecoverPartialA.m``, ``funRecoverPartialA_OneMidPlane.m``: lateral, range and a free elevation per point)
+at the true pose, and the AX=XB fit at 5 random points; here the partial poses and the midplane pose's roll
+are mapcal's (``registration.register_partial``, paper eq. 23, as for ``paper``), the rolls start at mapcal's
+star estimate (``invariants.recover_rolls``) and X at Tsai-Lenz over all pairs. The
 code's ``param_extract2.m`` sets ``d = |t|`` below 0.07 rad; here ``d = t . n`` at every angle
 (``geometry.screw_invariants``). Solver: ``scipy.optimize.least_squares`` (trust-region reflective, as
 ``lsqnonlin``'s default). No code of the authors' is copied.
