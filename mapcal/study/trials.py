@@ -168,6 +168,20 @@ class Scorer:
             out["external_precision_mm"] = precision(reconstruct_in_base(self.external, x))
         return out
 
+    def many(self, xs: np.ndarray) -> dict[str, np.ndarray]:
+        """The eq. 16-17 and X-error scores of a stack of estimates ``(D, 4, 4)``, each ``(D,)`` (vectorised
+        ``__call__`` without the Table 1 precisions; the evaluation points are error-free, so all finite)."""
+        rel = np.swapaxes(self.truth_x[:3, :3], 0, 1) @ xs[:, :3, :3]
+        out = {"rotation_error_deg": np.degrees(Rotation.from_matrix(rel).magnitude()),
+               "translation_error_mm": np.linalg.norm(xs[:, :3, 3] - self.truth_x[:3, 3], axis=1)}
+        if self.b is not None:
+            pts = apply(self.b[None] @ xs[:, None], self.p[None])  # (D, N, 3)
+            err = pts - self.c
+            out.update(accuracy_mm=np.linalg.norm(err.mean(axis=1), axis=1),
+                       precision_mm=np.linalg.norm(np.sqrt(((pts - pts.mean(axis=1, keepdims=True)) ** 2).mean(axis=1)), axis=1),
+                       accuracy_abs_mm=np.linalg.norm(np.abs(err).mean(axis=1), axis=1))
+        return out
+
 
 def bound_scores(obs_cal: Observations, noise: NoiseModel, score: Scorer, rng, draws: int) -> dict:
     """The Cramér-Rao bound on X for the calibration rows, as the mean scores of ``draws`` X errors drawn from
@@ -177,6 +191,8 @@ def bound_scores(obs_cal: Observations, noise: NoiseModel, score: Scorer, rng, d
     delta = rng.standard_normal((draws, 6)) @ (v * np.sqrt(np.clip(w, 0, None))).T
     rot = Rotation.from_rotvec(delta[:, :3]).as_matrix() @ score.truth_x[:3, :3]
     xs = make_transform(rot, score.truth_x[:3, 3] + delta[:, 3:])
+    if score.internal is None and score.external is None:
+        return {k: float(np.mean(v)) for k, v in score.many(xs).items()}
     rows = [score(x) for x in xs]
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
