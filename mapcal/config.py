@@ -45,6 +45,10 @@ class CalibrationConfig(Section):
     robust_scale: float = Field(3.0, gt=0, le=100, description="residual (in sigmas) where the robust loss bends")
     pure_translation_tol_deg: float = Field(0.1, gt=0, le=5)
     holdout_fraction: float = Field(0.5, gt=0, lt=1, description="share of pose groups held out for evaluation")
+    max_sd_rotation_deg: float = Field(1.0, gt=0, le=180, description="an estimator whose predicted SD of X's "
+                                       "rotation (worst axis) is above this returns no X but the reason")
+    max_sd_translation_mm: float = Field(1.0, gt=0, le=1000, description="the same limit for X's translation "
+                                         "(worst direction)")
 
 
 # -------------------------------------------------------------------------------------------- acoustics

@@ -462,6 +462,7 @@ class RunDirectory:
             np.array([a.tcp_pose for a in rows], dtype=float).reshape(-1, 6),
             np.array([a.image_mm for a in rows], dtype=float).reshape(-1, 3),
             np.array([a.range_mm for a in rows], dtype=float),
+            np.zeros(len(rows), bool),  # acquisitions are bi-plane or linear-array rows; midplane rows come from midplane.json
         )
 
     def export_observations(self, path=None) -> Path:

@@ -5,21 +5,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapcal.calibration.estimators import METHODS, bxp_point, calibrate
+from mapcal.calibration.estimators import METHODS, calibrate
 from mapcal.calibration.geometry import transform_error
 from mapcal.calibration.metrics import accuracy, precision, reconstruct_in_base, target_registration_error
 from mapcal.calibration.observations import Observations, write_observations_csv
 from mapcal.config import Config
 from mapcal.dataset import RunDirectory
-from mapcal.errors import InputError
+from mapcal.errors import InputError, Unobservable
 
 
 def holdout_split(obs: Observations, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pose-group ids for calibration and for evaluation (a seeded random split, paper: 60/60 of 125)."""
+    """Pose-group ids for calibration and for evaluation (a seeded random split, paper: 60/60 of 125). The groups
+    with a midplane row always stay in the calibration half: a linear-array calibration needs one."""
     ids = obs.group_ids()
-    perm = np.random.default_rng([seed, 7]).permutation(ids)
-    n_eval = int(round(len(ids) * fraction))
-    return np.sort(perm[n_eval:]), np.sort(perm[:n_eval])
+    keep = np.unique(obs.pose[obs.midplane])
+    perm = np.random.default_rng([seed, 7]).permutation(np.setdiff1d(ids, keep))
+    n_eval = min(int(round(len(ids) * fraction)), len(perm))
+    return np.sort(np.concatenate([keep, perm[n_eval:]])), np.sort(perm[:n_eval])
 
 
 def evaluate(obs: Observations, config: Config, truth: dict | None, seed: int) -> dict:
@@ -32,8 +34,8 @@ def evaluate(obs: Observations, config: Config, truth: dict | None, seed: int) -
     for name in METHODS:
         try:
             result = calibrate(obs, cfg, name)
-        except InputError as exc:
-            methods[name] = {"error": str(exc)}
+        except InputError as exc:  # an Unobservable refusal shows as "no result: <reason>"
+            methods[name] = {"error": str(exc), "refused": isinstance(exc, Unobservable)}
             continue
         results[name] = result
         entry = {"image_to_tcp": result.image_to_tcp.tolist(), "residual_rms_mm": result.residual_rms_mm}
@@ -54,16 +56,15 @@ def evaluate(obs: Observations, config: Config, truth: dict | None, seed: int) -
     for name in dict.fromkeys([cfg.method, "paper", "bxp", *(f"bxp[{k}]" for k in points)]):
         # external: the held-out poses; internal: the rows the method calibrated from (Table 1 of the paper)
         try:
-            if name.startswith("bxp["):
-                k = int(name[4:-1])
-                x = bxp_point(cal, cfg, k).image_to_tcp
-                internal = cal_full.subset(cal_full.point == k)
-            else:
-                x = calibrate(cal, cfg, name).image_to_tcp
-                internal = cal_full.subset(cal_full.point == min(points)) if name == "bxp" else cal_full
+            result = calibrate(cal, cfg, name)
         except InputError as exc:
-            split["methods"][name] = {"error": str(exc)}
+            split["methods"][name] = {"error": str(exc), "refused": isinstance(exc, Unobservable)}
             continue
+        x = result.image_to_tcp
+        if result.method.startswith("bxp["):  # BXp's internal rows: its point's
+            internal = cal_full.subset(cal_full.point == int(result.method[4:-1]))
+        else:
+            internal = cal_full
         entry = {}
         for prefix, rows in (("", held_full), ("internal_", internal)):
             pts = reconstruct_in_base(rows, x)
@@ -117,7 +118,7 @@ def run_observations(run: RunDirectory) -> Observations:
     return Observations.build(
         np.concatenate([obs.pose, np.full(len(rows), group)]), np.concatenate([obs.point, np.arange(len(rows))]),
         np.concatenate([obs.tcp_pose, [r["tcp_pose"] for r in rows]]), np.concatenate([obs.image_mm, image]),
-        np.concatenate([obs.range_mm, rng]))
+        np.concatenate([obs.range_mm, rng]), np.concatenate([obs.midplane, np.ones(len(rows), bool)]))
 
 
 def report_run(run: RunDirectory, config: Config, recorder=None) -> dict:

@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from mapcal.fileio import atomic_write_text
 
-LABELS = {"ml": "joint ML (mapcal default)", "paper": "AX=XB, the paper's pipeline", "bxp": "BXp, point 0",
+LABELS = {"ml": "joint ML (mapcal default)", "paper": "AX=XB, the paper's pipeline", "bxp": "BXp, largest image spread",
           "base-aligned": "base-aligned closed form"}
 
 
@@ -45,13 +45,18 @@ def table1_rows(summary: dict) -> list[dict]:
     methods = summary["holdout"]["methods"]
     for name, entry in methods.items():
         if name == "bxp" and any(k.startswith("bxp[") for k in methods):
-            continue  # the same as its first bxp[k] row
-        row = {"method": name, "label": label(name), "error": entry.get("error")}
+            continue  # the same as its bxp[k] row of the point with the largest spread
+        row = {"method": name, "label": label(name), "error": entry.get("error"), "refused": bool(entry.get("refused"))}
         for key in ("internal_precision_mm", "precision_mm", "internal_accuracy_mm", "accuracy_mm",
                     "n_internal_points", "n_points"):
             row[key] = entry.get(key)
         rows.append(row)
     return rows
+
+
+def outcome(entry: dict) -> str:
+    """What a method without a result says: "no result: <reason>" for an observability refusal, else "failed: ..."."""
+    return f"{'no result' if entry.get('refused') else 'failed'}: {entry['error']}"
 
 
 def _num(v, digits: int = 3) -> str:
@@ -74,7 +79,7 @@ def summary_markdown(summary: dict, result) -> str:
               "|---|---|---|---|---|"]
     for r in table1_rows(summary):
         if r["error"]:
-            lines.append(f"| {r['label']} | failed | | | |")
+            lines.append(f"| {r['label']} | {'no result' if r['refused'] else 'failed'} | | | |")
         else:
             lines.append(f"| {r['label']} | {_num(r['internal_precision_mm'])} | {_num(r['precision_mm'])} | "
                          f"{_num(r['internal_accuracy_mm'])} | {_num(r['accuracy_mm'])} |")
@@ -223,7 +228,7 @@ def render_html(run, config, obs, summary: dict, figures: list[tuple[str, bytes]
     rows = []
     for r in table1_rows(summary):
         if r["error"]:
-            rows.append([html.escape(r["label"]), f"failed: {html.escape(r['error'])}"] + [""] * (len(header) - 2))
+            rows.append([html.escape(r["label"]), html.escape(outcome(r))] + [""] * (len(header) - 2))
             continue
         row = [html.escape(r["label"]), _num(r["internal_precision_mm"]), _num(r["precision_mm"])]
         if sim:
@@ -236,7 +241,7 @@ def render_html(run, config, obs, summary: dict, figures: list[tuple[str, bytes]
     rows = []
     for name, entry in summary["methods"].items():
         if "error" in entry:
-            rows.append([html.escape(label(name)), f"failed: {html.escape(entry['error'])}"] + [""] * (len(header) - 2))
+            rows.append([html.escape(label(name)), html.escape(outcome(entry))] + [""] * (len(header) - 2))
             continue
         row = [html.escape(label(name)), _num(entry["residual_rms_mm"])]
         if sim and "rotation_error_deg" in entry:

@@ -177,7 +177,9 @@ def test_record_acquisitions_observations_round_trip_exact(tmp_path):
     assert np.array_equal(obs.tcp_pose, [a.tcp_pose for a in ok])
     assert np.array_equal(obs.image_mm, [a.image_mm for a in ok], equal_nan=True)
     assert np.array_equal(obs.range_mm, [a.range_mm for a in ok])
-    assert obs.is_linear and obs.midplane.sum() == 3  # the midplane rows read as interfaces.md defines them
+    # acquisitions are bi-plane or linear-array rows (a run's midplane rows come from midplane.json): rows with
+    # elevation exactly 0 and axial = range are not taken for midplane rows
+    assert obs.is_linear and not obs.midplane.any() and sum(a.image_mm[2] == 0 for a in ok) == 3
     assert len(rd.observations(include_failed=True)) == 12
 
 

@@ -2,6 +2,7 @@
 table, the figures and the rendered rig; `mapcal report RUN_DIR`; a run without truth (the physical arm)."""
 
 import base64
+from html import escape as html_escape
 import json
 import os
 import re
@@ -54,9 +55,13 @@ def test_report_has_the_matrix_with_its_uncertainty_and_the_table(run_dir):
     ev = json.loads((run_dir / "evaluation.json").read_text())
     table = html[html.index("as the paper's Table 1"):html.index("Every estimator")]
     assert "internal precision (mm)" in table and "external accuracy (mm)" in table
+    assert "error" not in ev["holdout"]["methods"]["ml"]
     for name in ("ml", "paper", "bxp[0]"):
         entry = ev["holdout"]["methods"][name]
-        assert f"{entry['precision_mm']:.3f}" in table and f"{entry['internal_precision_mm']:.3f}" in table
+        if entry.get("refused"):  # an observability refusal is shown with its reason, not as a failure
+            assert f"no result: {html_escape(entry['error'])}" in table
+        else:
+            assert f"{entry['precision_mm']:.3f}" in table and f"{entry['internal_precision_mm']:.3f}" in table
     assert "joint ML (mapcal default)" in table and "BXp, point #1" in table
     assert "Every estimator on all poses" in html and "rotation error" in html
 
@@ -79,10 +84,11 @@ def test_table1_rows_follow_evaluation_json(run_dir):
     ev = json.loads((run_dir / "evaluation.json").read_text())
     rows = table1_rows(ev)
     methods = ev["holdout"]["methods"]
-    assert [r["method"] for r in rows] == [m for m in methods if m != "bxp"]  # bxp is bxp[0]
+    assert [r["method"] for r in rows] == [m for m in methods if m != "bxp"]  # bxp is one of the bxp[k]
     for r in rows:
-        assert r["precision_mm"] == methods[r["method"]]["precision_mm"]
-        assert r["accuracy_mm"] == methods[r["method"]]["accuracy_mm"]
+        assert r["precision_mm"] == methods[r["method"]].get("precision_mm")
+        assert r["accuracy_mm"] == methods[r["method"]].get("accuracy_mm")
+        assert r["refused"] == bool(methods[r["method"]].get("refused"))
     # the joint ML generalises: its external precision is close to its internal one, unlike BXp's
     ml = methods["ml"]
     assert ml["precision_mm"] < 3 * ml["internal_precision_mm"] + 0.05

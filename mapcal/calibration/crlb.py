@@ -8,9 +8,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapcal.config import NoiseModel
-from mapcal.errors import InputError
+from mapcal.errors import Unobservable
 
 from .model import MeasurementSet, fisher_information
+from .observability import inverse_information
 from .observations import Observations
 
 
@@ -35,6 +36,7 @@ def cramer_rao_bound(obs: Observations, noise: NoiseModel, image_to_tcp: np.ndar
     the measured values are not used), evaluated at the true ``image_to_tcp`` (mm) and element position.
     The element position is a nuisance parameter: the bound is the X block of the inverse information."""
     info = fisher_information(MeasurementSet.from_observations(obs, noise), image_to_tcp, np.asarray(element_in_base_mm, float))
-    if np.linalg.cond(info) > 1e14:
-        raise InputError("the pose set leaves X unobservable (singular Fisher information)")
-    return CramerRaoBound(np.linalg.inv(info)[:6, :6])
+    cov, deficient = inverse_information(info)
+    if deficient:
+        raise Unobservable("the pose set leaves X unobservable (singular Fisher information): no finite bound")
+    return CramerRaoBound(cov[:6, :6])

@@ -7,22 +7,29 @@
   Tsai-Lenz AX=XB over all pairs);
 - ``tsai``, ``park``, ``daniilidis``, ``horaud``, ``andreff``: per-pose registration (star invariant recovery
   for linear arrays), then that AX=XB solver over all pose pairs;
-- ``bxp``: the paper's BXp baseline for virtual point 0 alone (``bxp_per_point`` gives every point).
+- ``bxp``: the paper's BXp baseline from the virtual point with the largest image spread (``bxp[k]``: point k;
+  ``bxp_per_point`` gives every point).
+
+Every estimator predicts the SD of X (its own covariance, or the Fisher bound of the rows it uses) and raises
+``Unobservable`` with a one-line reason instead of returning X when that SD is above
+``cfg.max_sd_rotation_deg`` / ``cfg.max_sd_translation_mm`` (observability.py).
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mapcal.config import CalibrationConfig, NoiseModel
-from mapcal.errors import InputError
+from mapcal.errors import InputError, Unobservable
 
 from .geometry import apply, make_transform
 from .invariants import recover_rolls
 from .model import MeasurementSet, residuals, update
+from .observability import fisher_covariance, inverse_information, require_observable
 from .observations import Observations, check_pure_translations
 from .registration import pose_groups, register_partial, register_points, roll_from_midplane, roll_transform
 
@@ -114,7 +121,9 @@ def fit_joint(
 
     Returns X, c, the (9, 9) inverse information of [delta, t_X, c] (from the noise model, scaled by the
     reduced chi-square) and that chi-square. ``robust_loss`` reweights residuals (IRLS) beyond
-    ``robust_scale`` sigmas. ``fix_x`` fits only c.
+    ``robust_scale`` sigmas; the covariance and chi-square then use the weights the fit converged to (an
+    outlier counts as much as its weight). ``fix_x`` fits only c. A direction the data leave free gets a huge
+    variance (observability.inverse_information), which the estimators' observability gate refuses.
     """
     ms = MeasurementSet.from_observations(obs, noise)
     free = slice(6, 9) if fix_x else slice(0, 9)
@@ -171,15 +180,12 @@ def fit_joint(
             lam *= 10.0
             if lam > 1e12:
                 break
-    j = jac.reshape(-1, 9)[:, free]
-    used = ms.weight.ravel() > 0
-    dof = max(int(used.sum()) - j.shape[1], 1)
-    chi2 = float((res**2).sum() / dof)
-    info = j.T @ j
-    if np.linalg.cond(info) > 1e14:
-        raise InputError("the calibration is unobservable from this pose set (rank-deficient information matrix)")
+    w = np.where(ms.weight > 0, weights(res), 0.0)  # the converged weights (1 for the linear loss)
+    j = (jac * np.sqrt(w)[..., None]).reshape(-1, 9)[:, free]
+    dof = max(float(w.sum()) - j.shape[1], 1.0)
+    chi2 = float((w * res**2).sum() / dof)
     cov = np.zeros((9, 9))
-    cov[free, free] = np.linalg.inv(info) * max(chi2, 1e-300)
+    cov[free, free] = inverse_information(j.T @ j)[0] * max(chi2, 1e-300)
     return x, c, cov, chi2
 
 
@@ -201,8 +207,17 @@ def fit_element(obs: Observations, noise: NoiseModel, image_to_tcp: np.ndarray) 
     return c
 
 
-def _result(method, obs, cfg, x, c=None, cov=None, notes=()):
+def _result(method, obs, cfg, x, c=None, cov=None, notes=(), *, used=None, why=""):
+    """The result of an estimator, or Unobservable when the predicted SD of X is above the configured limit.
+
+    ``cov`` (6, 6) is the estimator's own covariance of X; without one, the Fisher bound of the rows it used
+    (``used``, default all of ``obs``) at its estimate stands in (observability.fisher_covariance; a lower bound
+    for an estimator that is not efficient). ``why`` is the refusal's hint."""
     c = fit_element(obs, cfg.noise, x) if c is None else c
+    if cov is None:
+        cov = fisher_covariance(obs if used is None else used, cfg.noise, x, c)
+        notes = [*notes, "covariance: Cramér-Rao bound of the rows this estimator uses (its actual SD may be larger)"]
+    require_observable(cov, cfg, method, why)
     return CalibrationResult(
         method, x, c, unwhitened_residuals(obs, cfg.noise, x, c), len(obs), len(obs.group_ids()), cov, list(notes)
     )
@@ -237,7 +252,7 @@ def image_poses(obs: Observations, cfg: CalibrationConfig, pairing: str = "star"
     """Full image poses per pose group: (groups, image_to_phantom (G, 4, 4) mm).
 
     Bi-plane: Arun registration of each group. Linear array (or mixed): partial registration, the roll of the
-    first group with a 3-D row from that row, every other roll from screw invariants (``pairing`` "star" or the
+    midplane group from its midplane rows (``_midplane_roll``), every other roll from screw invariants (``pairing`` "star" or the
     paper's "chain"). Only the ``registrable`` groups are used.
     """
     obs = registrable(obs)
@@ -255,10 +270,11 @@ def image_poses(obs: Observations, cfg: CalibrationConfig, pairing: str = "star"
 
 
 def _midplane_roll(obs: Observations, g, partial: np.ndarray) -> tuple[int, float]:
-    """The first group with a 3-D row (a midplane or bi-plane row) and the roll (rad) those rows give its
-    partial pose (paper eq. 23)."""
-    mid = g.take(obs.full.astype(float), fill=0.0) > 0
-    ref = int(np.flatnonzero(mid.any(axis=1))[0])
+    """The reference group and the roll (rad) its 3-D rows give its partial pose (paper eq. 23): the group with
+    the most midplane rows (without midplane rows, the one with the most bi-plane rows)."""
+    rows = obs.midplane if obs.midplane.any() else obs.full
+    mid = g.take(rows.astype(float), fill=0.0) > 0
+    ref = int(np.argmax(mid.sum(axis=1)))
     k = np.flatnonzero(mid[ref])
     roll = roll_from_midplane(np.repeat(partial[ref][None], len(k), 0), g.take(obs.image_mm)[ref, k], g.phantom_mm[ref, k])
     return ref, float(np.angle(np.exp(1j * roll).mean()))
@@ -298,7 +314,7 @@ def base_aligned(obs: Observations, cfg: CalibrationConfig) -> CalibrationResult
     """Closed form: X's rotation from R_A = R_B R_X averaged on SO(3), then a linear solve for t_X and c."""
     check_observations(obs, cfg)
     x, c = _base_aligned_solution(obs, cfg)
-    return _result("base-aligned", obs, cfg, x, c)
+    return _result("base-aligned", obs, cfg, x, c, used=registrable(obs))
 
 
 def joint_ml(obs: Observations, cfg: CalibrationConfig) -> CalibrationResult:
@@ -320,7 +336,7 @@ def _handeye_method(name: str, pairing: str = "star", label: str | None = None):
 
         groups, a = image_poses(obs, cfg, pairing)
         x = handeye.solve_handeye_poses(groups.base_to_tcp, a, name, pairs="all")
-        return _result(label or name, obs, cfg, x)
+        return _result(label or name, obs, cfg, x, used=registrable(obs))
 
     estimator.__name__ = label or name
     estimator.__doc__ = (
@@ -332,11 +348,12 @@ def _handeye_method(name: str, pairing: str = "star", label: str | None = None):
 
 
 def _as_in_plane(obs: Observations) -> Observations:
-    """The paper's BXp assumption for linear-array rows: the point is in the midplane (elevation 0)."""
+    """The paper's BXp assumption for linear-array rows: the point is in the midplane (elevation 0). Every row
+    of the result is a 3-D row (none marked midplane: BXp's isotropic model uses axial, not range)."""
     image = obs.image_mm.copy()
     partial = ~obs.full
     image[partial, 1], image[partial, 2] = obs.range_mm[partial], 0.0
-    return Observations.build(obs.pose, obs.point, obs.tcp_pose, image, obs.range_mm)
+    return Observations.build(obs.pose, obs.point, obs.tcp_pose, image, obs.range_mm, np.zeros(len(obs), bool))
 
 
 def _linear_closed_form(rows: Observations) -> tuple[np.ndarray, np.ndarray]:
@@ -355,34 +372,79 @@ def _linear_closed_form(rows: Observations) -> tuple[np.ndarray, np.ndarray]:
     return make_transform(rot, t[:3]), t[3:]
 
 
+BXP_MIN_ROWS = 4
+
+
+def bxp_rows(obs: Observations, point: int) -> Observations:
+    """The rows BXp uses for one virtual point, all 3-D: its rows with a measured 3-D position (bi-plane and
+    midplane rows) when it has at least ``BXP_MIN_ROWS``, else every row with linear-array rows taken as in-plane
+    (the paper's assumption; where the point barely moves in the image, that assumption's elevation error alone
+    turns X by many degrees)."""
+    rows = obs.subset(obs.point == point)
+    measured = rows.subset(rows.full)
+    if len(measured) >= BXP_MIN_ROWS:
+        return Observations.build(measured.pose, measured.point, measured.tcp_pose, measured.image_mm,
+                                  measured.range_mm, np.zeros(len(measured), bool))
+    return _as_in_plane(rows)
+
+
+def image_spread_mm(rows: Observations) -> float:
+    """RMS distance (mm) of the rows' image positions (n, 3) from their mean: how much the point moves in the
+    image across pose groups, which is what determines X's rotation in BXp."""
+    p = rows.image_mm
+    return float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))) if len(p) else 0.0
+
+
 def bxp_point(obs: Observations, cfg: CalibrationConfig, point: int) -> CalibrationResult:
-    """BXp (paper eq. 1) from the acquisitions of one virtual point: X and that point's Base position.
+    """BXp (paper eq. 1) from the acquisitions of one virtual point (``bxp_rows``): X and that point's Base position.
 
     Linear start (R_B R_X p + R_B t_X - c = -t_B is linear in vec R_X, t_X, c), projection onto SO(3), then the
-    isotropic least-squares refinement. Linear-array rows are taken as in-plane (the paper's assumption).
+    isotropic least-squares refinement, whose covariance (scaled by the residuals) is the predicted SD the
+    observability gate checks. Unobservable when that SD is above the configured limit.
     """
-    rows = _as_in_plane(obs.subset(obs.point == point))
-    if len(rows) < 4:
-        raise InputError(f"virtual point {point} has {len(rows)} acquisitions; BXp needs at least 4")
+    rows = bxp_rows(obs, point)
+    if len(rows) < BXP_MIN_ROWS:
+        raise InputError(f"virtual point {point} has {len(rows)} acquisitions; BXp needs at least {BXP_MIN_ROWS}")
     x0, c0 = _linear_closed_form(rows)
     iso = NoiseModel(lateral_mm=1.0, axial_mm=1.0, elevation_mm=1.0, range_mm=1.0, midplane_mm=1.0)
-    full = Observations.build(rows.pose, rows.point, rows.tcp_pose, rows.image_mm)  # every row 3-D, isotropic
-    x, c, cov, _ = fit_joint(full, iso, x0, c0)
+    x, c, cov, _ = fit_joint(rows, iso, x0, c0)
+    mine = obs.point == point
+    in_plane = 0 if (obs.full & mine).sum() >= BXP_MIN_ROWS else int((~obs.full & mine).sum())
+    spread = image_spread_mm(rows)
+    why = (f"virtual point {point} barely moves in the image across pose groups (RMS spread {spread:.2g} mm over "
+           f"{len(rows)} rows; bxp takes the point with the largest spread, ml every point)")
+    name = f"bxp[{point}]"
+    require_observable(cov[:6, :6], cfg, name, why)
+    notes = [f"linear-array rows taken as in-plane (paper assumption): {in_plane} of {len(rows)}"] if in_plane else []
+    notes.append(f"virtual point {point}: RMS image spread {spread:.3g} mm; covariance from its residuals")
     return CalibrationResult(
-        f"bxp[{point}]", x, c, unwhitened_residuals(full, iso, x, c), len(rows), len(rows.group_ids()),
-        None, ["linear-array rows taken as in-plane (paper assumption)"] if obs.is_linear else [],
+        name, x, c, unwhitened_residuals(rows, iso, x, c), len(rows), len(rows.group_ids()), cov[:6, :6], notes,
     )
 
 
-def bxp_per_point(obs: Observations, cfg: CalibrationConfig) -> dict[int, CalibrationResult]:
+def bxp_best_point(obs: Observations) -> int:
+    """The virtual point with the largest image spread over the rows BXp would use (``image_spread_mm``)."""
+    points = [int(k) for k in np.unique(obs.point)]
+    spread = [image_spread_mm(r) if len(r := bxp_rows(obs, k)) >= BXP_MIN_ROWS else -1.0 for k in points]
+    return points[int(np.argmax(spread))]
+
+
+def bxp_per_point(obs: Observations, cfg: CalibrationConfig) -> dict[int, CalibrationResult | Unobservable]:
+    """BXp for every virtual point: its result, or the Unobservable refusal."""
     check_pure_translations(obs, cfg.pure_translation_tol_deg)
-    return {int(k): bxp_point(obs, cfg, int(k)) for k in np.unique(obs.point)}
+    out = {}
+    for k in np.unique(obs.point):
+        try:
+            out[int(k)] = bxp_point(obs, cfg, int(k))
+        except Unobservable as exc:
+            out[int(k)] = exc
+    return out
 
 
 def bxp(obs: Observations, cfg: CalibrationConfig) -> CalibrationResult:
-    """The paper's BXp baseline from virtual point 0 alone (linear-array rows taken as in-plane)."""
+    """The paper's BXp baseline from the virtual point with the largest image spread (``bxp[k]``: point k)."""
     check_pure_translations(obs, cfg.pure_translation_tol_deg)
-    return bxp_point(obs, cfg, int(np.min(obs.point)))
+    return bxp_point(obs, cfg, bxp_best_point(obs))
 
 
 METHODS = {
@@ -396,7 +458,14 @@ DEFAULT_METHOD = "ml"
 
 
 def calibrate(obs: Observations, cfg: CalibrationConfig, method: str | None = None) -> CalibrationResult:
+    """X by ``method`` (a METHODS name, or ``bxp[k]``: BXp from virtual point k). InputError for unusable input,
+    Unobservable (an InputError) when the method's predicted SD of X is above the configured limit."""
     method = method or cfg.method
+    if (m := re.fullmatch(r"bxp\[(\d+)\]", method)) is not None:
+        check_pure_translations(obs, cfg.pure_translation_tol_deg)
+        if int(m[1]) not in obs.point:
+            raise InputError(f"{method}: the table has no virtual point {m[1]} (points {sorted(set(obs.point.tolist()))})")
+        return bxp_point(obs, cfg, int(m[1]))
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     return METHODS[method](obs, cfg)

@@ -21,6 +21,7 @@ TCP_COLUMNS = ("tcp_x", "tcp_y", "tcp_z", "tcp_rx", "tcp_ry", "tcp_rz")
 IMAGE_COLUMNS = ("lateral_mm", "axial_mm", "elevation_mm")
 REQUIRED_COLUMNS = ("pose", "point", *TCP_COLUMNS, "lateral_mm")
 ALL_COLUMNS = (*REQUIRED_COLUMNS, "axial_mm", "elevation_mm", "range_mm")
+MIDPLANE_COLUMN = "midplane"  # optional: 1 for a midplane row, 0 for any other
 
 #: two acquisitions of one pose group may differ in TCP orientation by at most this much (deg); more means
 #: the robot did not make a pure translation and the virtual phantom would be wrong.
@@ -36,6 +37,8 @@ class Observations:
     tcp_pose:  (n, 6) ur_rtde TCP pose in Base, metres and rotation vector (rad)
     image_mm:  (n, 3) active point in the image frame (lateral x, axial y, elevation z), mm, NaN if unknown
     range_mm:  (n,) distance from the linear array's axis, sqrt(y^2 + z^2), mm
+    midplane_flag: (n,) bool, which rows are midplane rows, or None for a table that does not say (then the
+               legacy rule of ``midplane``)
     """
 
     pose: np.ndarray
@@ -43,17 +46,21 @@ class Observations:
     tcp_pose: np.ndarray
     image_mm: np.ndarray
     range_mm: np.ndarray
+    midplane_flag: np.ndarray | None = None
 
     def __post_init__(self):
         n = len(self.pose)
         shapes = {"point": (n,), "tcp_pose": (n, 6), "image_mm": (n, 3), "range_mm": (n,)}
+        if self.midplane_flag is not None:
+            shapes["midplane_flag"] = (n,)
         for name, shape in shapes.items():
             if np.shape(getattr(self, name)) != shape:
                 raise ValueError(f"Observations.{name} has shape {np.shape(getattr(self, name))}, expected {shape}")
 
     @classmethod
-    def build(cls, pose, point, tcp_pose, image_mm, range_mm=None) -> "Observations":
-        """Build from arrays; ``range_mm`` defaults to sqrt(y^2 + z^2) where both are known."""
+    def build(cls, pose, point, tcp_pose, image_mm, range_mm=None, midplane=None) -> "Observations":
+        """Build from arrays; ``range_mm`` defaults to sqrt(y^2 + z^2) where both are known; ``midplane`` (n,) bool
+        marks the midplane rows (None: the legacy rule, see ``Observations.midplane``)."""
         image_mm = np.asarray(image_mm, dtype=float).reshape(-1, 3)
         derived = np.hypot(image_mm[:, 1], image_mm[:, 2])
         if range_mm is None:
@@ -66,6 +73,7 @@ class Observations:
             np.asarray(tcp_pose, dtype=float).reshape(-1, 6),
             image_mm,
             range_mm,
+            None if midplane is None else np.asarray(midplane, dtype=bool).reshape(-1),
         )
 
     def __len__(self) -> int:
@@ -83,8 +91,11 @@ class Observations:
 
     @property
     def midplane(self) -> np.ndarray:
-        """(n,) bool: midplane rows (the element found in the linear array's midplane): elevation exactly 0 and
-        axial equal to range, as the observations table defines them."""
+        """(n,) bool: midplane rows (the element found in the linear array's midplane), as marked
+        (``midplane_flag``, the table's ``midplane`` column); for a table without the mark the legacy rule,
+        elevation exactly 0 and axial equal to range."""
+        if self.midplane_flag is not None:
+            return self.full & self.midplane_flag
         return self.full & (self.image_mm[:, 2] == 0.0) & (self.image_mm[:, 1] == self.range_mm)
 
     @property
@@ -93,7 +104,8 @@ class Observations:
         return pose_to_transform(self.tcp_pose)
 
     def subset(self, mask) -> "Observations":
-        return Observations(self.pose[mask], self.point[mask], self.tcp_pose[mask], self.image_mm[mask], self.range_mm[mask])
+        flag = None if self.midplane_flag is None else self.midplane_flag[mask]
+        return Observations(self.pose[mask], self.point[mask], self.tcp_pose[mask], self.image_mm[mask], self.range_mm[mask], flag)
 
     def select_poses(self, pose_ids) -> "Observations":
         return self.subset(np.isin(self.pose, pose_ids))
@@ -179,17 +191,32 @@ def read_observations_csv(path: str | os.PathLike) -> Observations:
     if np.any(np.abs(tcp[:, :3]) > 10.0):
         row = int(np.flatnonzero(np.abs(tcp[:, :3]).max(axis=1) > 10.0)[0]) + 2
         raise InputError(f"row {row}: TCP position over 10 m; tcp_x, tcp_y, tcp_z are in metres, not mm")
-    return Observations.build(values["pose"], values["point"], tcp, image, values["range_mm"])
+    midplane = None
+    if MIDPLANE_COLUMN in header:
+        j = header.index(MIDPLANE_COLUMN)
+        cells = [r[j].strip() for r in rows]
+        bad = [i for i, cell in enumerate(cells) if cell not in ("0", "1")]
+        if bad:
+            raise InputError(f"row {bad[0] + 2}, column {MIDPLANE_COLUMN!r}: {cells[bad[0]]!r} must be 1 (a midplane "
+                             "row) or 0")
+        midplane = np.array([cell == "1" for cell in cells])
+        flat = midplane & partial
+        if flat.any():
+            raise InputError(f"row {int(np.flatnonzero(flat)[0]) + 2}: a midplane row (midplane = 1) needs axial_mm "
+                             "and elevation_mm (axial = range, elevation 0)")
+    return Observations.build(values["pose"], values["point"], tcp, image, values["range_mm"], midplane)
 
 
 def observations_to_csv_text(obs: Observations) -> str:
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(["pose", "point", *TCP_COLUMNS, *IMAGE_COLUMNS, "range_mm"])
+    writer.writerow(["pose", "point", *TCP_COLUMNS, *IMAGE_COLUMNS, "range_mm", MIDPLANE_COLUMN])
+    midplane = obs.midplane
     for i in range(len(obs)):
         cells = [str(int(obs.pose[i])), str(int(obs.point[i]))]
         cells += [repr(float(v)) for v in obs.tcp_pose[i]]
         cells += ["" if np.isnan(v) else repr(float(v)) for v in (*obs.image_mm[i], obs.range_mm[i])]
+        cells.append("1" if midplane[i] else "0")
         writer.writerow(cells)
     return out.getvalue()
 

@@ -129,7 +129,7 @@ def simulate(
         meas[:, 1:] = np.nan
         i0 = midplane[0] * n_points + midplane[1]
         meas[i0, 1], meas[i0, 2] = rng_mm[i0], 0.0  # the midplane row: elevation reported as 0
-        obs = Observations.build(pose_id, point_id, tcp_pose, meas, rng_mm)
+        obs = Observations.build(pose_id, point_id, tcp_pose, meas, rng_mm, midplane=np.arange(len(meas)) == i0)
     else:
-        obs = Observations.build(pose_id, point_id, tcp_pose, meas)
+        obs = Observations.build(pose_id, point_id, tcp_pose, meas, midplane=np.zeros(len(meas), bool))
     return obs, SyntheticTruth(np.asarray(image_to_tcp, dtype=float), c, p_true)

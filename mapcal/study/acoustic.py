@@ -70,7 +70,7 @@ def acoustic_trial(spec: dict, cfg: StudyConfig) -> list[dict]:
     image = np.column_stack([lat, np.where(is3d, ax, np.nan), np.where(is3d, el, np.nan)])
     mid = obs0.midplane
     image[mid] = np.column_stack([lat[mid], rng_mm[mid], np.zeros(mid.sum())])  # the midplane row
-    obs = Observations.build(obs0.pose, obs0.point, obs0.tcp_pose, image, rng_mm).subset(ok)
+    obs = Observations.build(obs0.pose, obs0.point, obs0.tcp_pose, image, rng_mm, mid).subset(ok)
     p_true = truth.image_mm[ok]
     err = {"lateral": lat[ok] - p_true[:, 0], "range": rng_mm[ok] - np.hypot(p_true[:, 1], p_true[:, 2])}
     three_d = is3d[ok]

@@ -37,6 +37,7 @@ from mapcal.calibration.metrics import accuracy, point_precision, precision, rec
 from mapcal.calibration.observations import Observations
 from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm, random_image_to_tcp, simulate
 from mapcal.config import CalibrationConfig, NoiseModel, StudyConfig
+from mapcal.errors import Unobservable
 
 SWEEPS = ("fig7", "fig8", "table1", "acoustic")  # sweep_id = index
 FIG7_METHODS = ("bxp", "ml")
@@ -147,9 +148,12 @@ def bound_scores(obs_cal: Observations, noise: NoiseModel, score: Scorer, rng, d
 
 
 def _attempt(method: str, fn, score, **score_kw) -> dict:
-    """Run one estimator; a failure is a row with ``ok = 0`` and the error's first line."""
+    """Run one estimator; a failure is a row with ``ok = 0`` and the error's first line, an observability refusal
+    (Unobservable) one with ``ok = 0`` and "no result: <reason>"."""
     try:
         return {"method": method, "ok": 1, "error": "", **score(fn(), **score_kw)}
+    except Unobservable as exc:
+        return {"method": method, "ok": 0, "error": f"no result: {str(exc).splitlines()[0][:240]}"}
     except Exception as exc:  # an estimator that fails on a draw is reported, not hidden
         return {"method": method, "ok": 0, "error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"}
 
@@ -169,7 +173,7 @@ def _fig7(spec: dict, cfg: StudyConfig) -> list[dict]:
     image = obs.image_mm.copy()
     image[:, :2] += _segmentation_error(rng, seg, (len(obs), 2), cfg.segmentation_distribution)
     image[:, 2] += rng.normal(scale=oop, size=len(obs))
-    obs = Observations.build(obs.pose, obs.point, obs.tcp_pose, image)
+    obs = Observations.build(obs.pose, obs.point, obs.tcp_pose, image, midplane=obs.midplane)
     cal, ev = split_poses(rng, cfg.n_poses, cfg.n_calibration, cfg.n_evaluation)
     s = _model_sd(seg, cfg.segmentation_distribution, cfg.noise_floor_mm)
     noise = NoiseModel(lateral_mm=s, axial_mm=s, range_mm=s, elevation_mm=max(oop, cfg.noise_floor_mm),
@@ -196,7 +200,7 @@ def _fig8(spec: dict, cfg: StudyConfig) -> list[dict]:
     image[:, 0] += err[:, 0]
     mid = obs.midplane
     image[mid, 1] = rng_mm[mid]  # a midplane row reports axial = range, elevation 0
-    obs = Observations.build(obs.pose, obs.point, obs.tcp_pose, image, rng_mm)
+    obs = Observations.build(obs.pose, obs.point, obs.tcp_pose, image, rng_mm, mid)
     cal, ev = split_poses(rng, cfg.n_poses, cfg.n_calibration, cfg.n_evaluation)
     s = _model_sd(seg, cfg.segmentation_distribution, cfg.noise_floor_mm)
     noise = NoiseModel(lateral_mm=s, axial_mm=s, elevation_mm=s, range_mm=s, midplane_mm=max(oop, cfg.noise_floor_mm))

@@ -1,0 +1,87 @@
+"""Observability, one mechanism for every estimator: the predicted SD of X (from the covariance an estimator
+reports, or the Fisher information of the rows it uses) and the refusal when that SD is above the configured
+limit (``CalibrationConfig.max_sd_rotation_deg``, ``max_sd_translation_mm``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapcal.config import CalibrationConfig, NoiseModel
+from mapcal.errors import Unobservable
+
+from .model import MeasurementSet, fisher_information
+from .observations import Observations
+
+#: eigenvalues of the (Jacobi-scaled) information below this fraction of the largest carry no information: their
+#: directions get this fraction's inverse as variance (finite, far above any limit) instead of a LinAlgError
+RANK_TOL = 1e-15
+
+
+def inverse_information(info: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Covariance (k, k) = inverse of an information matrix (k, k), and whether it is rank-deficient.
+
+    Inverted by eigen-decomposition after Jacobi scaling (the mm and rad columns differ by ~1e3); directions
+    without information get a huge but finite variance, so that a predicted SD, not an exception, says so."""
+    d = np.sqrt(np.maximum(np.diag(info), 1e-300))
+    lam, vec = np.linalg.eigh(info / d[:, None] / d[None, :])
+    floor = RANK_TOL * max(lam[-1], 1e-300)
+    deficient = bool(lam[0] <= floor)
+    cov = (vec / np.maximum(lam, floor)) @ vec.T
+    return cov / d[:, None] / d[None, :], deficient
+
+
+@dataclass(frozen=True)
+class PredictedSD:
+    """SD of X's rotation (deg) and translation (mm) along their worst-determined directions (unit vectors,
+    TCP frame), from the (6, 6) covariance of [rotation vector (rad), translation (mm)]."""
+
+    rotation_deg: float
+    translation_mm: float
+    rotation_axis: np.ndarray
+    translation_axis: np.ndarray
+
+    @classmethod
+    def from_covariance(cls, cov: np.ndarray) -> "PredictedSD":
+        lr, vr = np.linalg.eigh(cov[:3, :3])
+        lt, vt = np.linalg.eigh(cov[3:6, 3:6])
+        return cls(float(np.degrees(np.sqrt(max(lr[-1], 0.0)))), float(np.sqrt(max(lt[-1], 0.0))), vr[:, -1], vt[:, -1])
+
+
+def predicted_sd(cov: np.ndarray) -> PredictedSD:
+    """The predicted SD of X from its (6, 6) covariance (or the (9, 9) one with the element, whose X block is used)."""
+    return PredictedSD.from_covariance(np.asarray(cov)[:6, :6])
+
+
+def fisher_covariance(obs: Observations, noise: NoiseModel, image_to_tcp: np.ndarray, element_mm) -> np.ndarray:
+    """(6, 6) covariance bound of X (the element a nuisance parameter) from the Fisher information of ``obs`` under
+    the noise model, at the given X (mm) and element position (Base, mm): what any unbiased estimator using
+    these rows can at best reach."""
+    info = fisher_information(MeasurementSet.from_observations(obs, noise), image_to_tcp, np.asarray(element_mm, float))
+    return inverse_information(info)[0][:6, :6]
+
+
+def _direction(v: np.ndarray) -> str:
+    v = v * np.sign(v[np.argmax(np.abs(v))])
+    return f"[{v[0]:.2f}, {v[1]:.2f}, {v[2]:.2f}]"
+
+
+def _sd(value: float, unit: str) -> str:
+    return f"{value:.3g}{unit}" if value < 1e4 else f"unbounded ({value:.1e}{unit})"
+
+
+def require_observable(cov: np.ndarray, cfg: CalibrationConfig, method: str, why: str = "") -> PredictedSD:
+    """Raise Unobservable (one line: which part of X, its predicted SD, the limit, the ``why`` hint) when the
+    predicted SD from ``cov`` (6, 6) is above the configured limit; else return the predicted SD."""
+    sd = predicted_sd(cov)
+    parts = []
+    if not sd.rotation_deg <= cfg.max_sd_rotation_deg:
+        parts.append(f"rotation (predicted SD {_sd(sd.rotation_deg, '°')} about TCP axis {_direction(sd.rotation_axis)}, "
+                     f"limit {cfg.max_sd_rotation_deg:g}°)")
+    if not sd.translation_mm <= cfg.max_sd_translation_mm:
+        parts.append(f"translation (predicted SD {_sd(sd.translation_mm, ' mm')} along TCP {_direction(sd.translation_axis)}, "
+                     f"limit {cfg.max_sd_translation_mm:g} mm)")
+    if parts:
+        raise Unobservable(f"{method}: X's {' and '.join(parts)} {'is' if len(parts) == 1 else 'are'} not determined" + (f": {why}" if why else ""))
+    return sd
