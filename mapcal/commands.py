@@ -34,6 +34,7 @@ def calibrate_command(args) -> int:
     if args.method == "list":
         for name, fn in METHODS.items():
             print(f"{name:14s} {(fn.__doc__ or '').strip().splitlines()[0] if fn.__doc__ else ''}")
+        print(f"{'bxp[k]':14s} BXp from virtual point k")
         return 0
     cfg = load_config(args.config).calibration
     obs = read_observations_csv(_observations_path(args))
@@ -167,6 +168,8 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
     if held.get("precision_mm") is not None:
         acc = f", accuracy {held['accuracy_mm']:.3f} mm" if held.get("accuracy_mm") is not None else ""
         print(f"held-out poses ({len(summary['holdout']['evaluation_poses'])}): precision {held['precision_mm']:.3f} mm{acc}")
+    elif "error" in held:
+        print(f"held-out poses: {'no result' if held.get('refused') else 'failed'}: {held['error']}")
     return 0
 
 

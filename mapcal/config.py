@@ -405,6 +405,12 @@ class StudyConfig(Section):
         "normal", description="segmentation error: N(0, s) as the paper states, or U[0, s) as its authors' code draws")
     noise_floor_mm: float = Field(1e-3, gt=0, le=1, description="smallest SD the estimators' noise model and the "
                                   "bound use (for an error-free axis)")
+    max_sd_rotation_deg: float = Field(180.0, gt=0, le=180, description="the estimators' observability gate in "
+                                       "the study (as calibration.max_sd_rotation_deg): above it a row is 'no result'; "
+                                       "the default refuses only an X the data do not determine at all, since the "
+                                       "study measures the errors")
+    max_sd_translation_mm: float = Field(1000.0, gt=0, le=1000, description="the same for X's translation "
+                                         "(as calibration.max_sd_translation_mm)")
     bound_draws: int = Field(256, ge=8, le=100000, description="X errors drawn from the Cramer-Rao covariance to "
                              "score an efficient estimator")
     table1_noise_mm: float = Field(0.5, gt=0, le=20, description="Table 1 analogue: segmentation SD, every axis")

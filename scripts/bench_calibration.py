@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from mapcal.calibration import handeye
 from mapcal.calibration.crlb import cramer_rao_bound
-from mapcal.calibration.estimators import bxp, calibrate, image_poses
+from mapcal.calibration.estimators import bxp_point, calibrate, image_poses
 from mapcal.calibration.metrics import target_registration_error
 from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm, random_image_to_tcp, simulate
 from mapcal.config import CalibrationConfig, NoiseModel
@@ -39,7 +39,8 @@ def _errors(estimate, truth):
 def run_condition(args):
     array, sigma, phantom, trials, seed = args
     noise = NoiseModel(lateral_mm=sigma, axial_mm=sigma, elevation_mm=sigma, range_mm=sigma, midplane_mm=0.3)
-    cfg = CalibrationConfig(noise=noise)
+    # a benchmark measures errors: the observability gate refuses only an X the data leave undetermined
+    cfg = CalibrationConfig(noise=noise, max_sd_rotation_deg=180.0, max_sd_translation_mm=1000.0)
     rows: dict[str, list] = {}
     bound = None
     for trial in range(trials):
@@ -66,7 +67,7 @@ def run_condition(args):
 
         record("joint ML (mapcal default)", lambda: calibrate(obs, cfg, "ml").image_to_tcp)
         record("base-aligned", lambda: calibrate(obs, cfg, "base-aligned").image_to_tcp)
-        record("BXp point 1 (paper baseline)", lambda: bxp(obs, cfg).image_to_tcp)
+        record("BXp point 1 (paper baseline)", lambda: bxp_point(obs, cfg, 0).image_to_tcp)
         t0 = time.perf_counter()
         groups, a_paper = image_poses(obs, cfg, "chain")
         t_paper_poses = time.perf_counter() - t0

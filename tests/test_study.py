@@ -123,3 +123,15 @@ def test_quick_run_writes_every_output_and_resumes(tmp_path, capsys):
     assert main([*argv, "--seed", "5"]) == 2  # other settings in the same folder: refused, nothing lost
     assert "other settings" in capsys.readouterr().err
     assert (out / "trials.csv").read_text() == first
+
+
+def test_an_observability_refusal_is_a_no_result_row():
+    """With the gate at the calibration defaults (1°, 1 mm) a noisy draw's estimators return no X: the trial's
+    rows say "no result: <reason>" (ok = 0) rather than crash or score a large error; the bound row stays."""
+    cfg = tiny_config(max_sd_rotation_deg=1.0, max_sd_translation_mm=1.0).study.model_dump(mode="json")
+    rows = trial({"seed": 0, "cell_id": 0, "config": cfg, "study": "fig7", "repeat": 0, "seg_mm": 2.0, "oop_mm": 2.0})["rows"]
+    by = {r["method"]: r for r in rows}
+    for method in ("bxp", "ml"):
+        assert by[method]["ok"] == 0 and by[method]["error"].startswith(f"no result: {method}"), by[method]
+        assert "not determined" in by[method]["error"] and "accuracy_mm" not in by[method]
+    assert by["bound"]["ok"] == 1

@@ -121,8 +121,8 @@ def fit_joint(
 
     Returns X, c, the (9, 9) inverse information of [delta, t_X, c] (from the noise model, scaled by the
     reduced chi-square) and that chi-square. ``robust_loss`` reweights residuals (IRLS) beyond
-    ``robust_scale`` sigmas; the covariance and chi-square then use the weights the fit converged to (an
-    outlier counts as much as its weight). ``fix_x`` fits only c. A direction the data leave free gets a huge
+    ``robust_scale`` sigmas; the covariance is then the M-estimator sandwich with the weights the fit converged
+    to (an outlier counts as much as its weight) and the chi-square is weighted by them. ``fix_x`` fits only c. A direction the data leave free gets a huge
     variance (observability.inverse_information), which the estimators' observability gate refuses.
     """
     ms = MeasurementSet.from_observations(obs, noise)
@@ -180,12 +180,17 @@ def fit_joint(
             lam *= 10.0
             if lam > 1e12:
                 break
-    w = np.where(ms.weight > 0, weights(res), 0.0)  # the converged weights (1 for the linear loss)
-    j = (jac * np.sqrt(w)[..., None]).reshape(-1, 9)[:, free]
-    dof = max(float(w.sum()) - j.shape[1], 1.0)
-    chi2 = float((w * res**2).sum() / dof)
+    w = np.where(ms.weight > 0, weights(res), 0.0).ravel()  # the weights the fit converged to (1: linear loss)
+    j = jac.reshape(-1, 9)[:, free]
+    n_used = int((ms.weight > 0).sum())
+    chi2 = float((w * res.ravel() ** 2).sum() / max(float(w.sum()) - j.shape[1], 1.0))
     cov = np.zeros((9, 9))
-    cov[free, free] = inverse_information(j.T @ j)[0] * max(chi2, 1e-300)
+    h_inv = inverse_information((j * w[:, None]).T @ j)[0]
+    if robust_loss == "linear":
+        cov[free, free] = h_inv * max(chi2, 1e-300)
+    else:  # M-estimator sandwich: H^-1 (sum (w r)^2 J^T J) H^-1, H = J^T W J; outliers count by their weight
+        meat = (j * ((w * res.ravel()) ** 2)[:, None]).T @ j
+        cov[free, free] = h_inv @ meat @ h_inv * n_used / max(n_used - j.shape[1], 1)
     return x, c, cov, chi2
 
 
@@ -216,7 +221,8 @@ def _result(method, obs, cfg, x, c=None, cov=None, notes=(), *, used=None, why="
     c = fit_element(obs, cfg.noise, x) if c is None else c
     if cov is None:
         cov = fisher_covariance(obs if used is None else used, cfg.noise, x, c)
-        notes = [*notes, "covariance: Cramér-Rao bound of the rows this estimator uses (its actual SD may be larger)"]
+        notes = [*notes, "covariance: Cramér-Rao bound of the rows this estimator uses, scaled by their reduced "
+                 "chi-square at its X (its actual SD may be larger)"]
     require_observable(cov, cfg, method, why)
     return CalibrationResult(
         method, x, c, unwhitened_residuals(obs, cfg.noise, x, c), len(obs), len(obs.group_ids()), cov, list(notes)
@@ -271,10 +277,11 @@ def image_poses(obs: Observations, cfg: CalibrationConfig, pairing: str = "star"
 
 def _midplane_roll(obs: Observations, g, partial: np.ndarray) -> tuple[int, float]:
     """The reference group and the roll (rad) its 3-D rows give its partial pose (paper eq. 23): the group with
-    the most midplane rows (without midplane rows, the one with the most bi-plane rows)."""
+    the most midplane rows; without a midplane row among ``g``'s groups (a mixed table, whose midplane group has
+    too few rows to register), the first group with a bi-plane row."""
     rows = obs.midplane if obs.midplane.any() else obs.full
     mid = g.take(rows.astype(float), fill=0.0) > 0
-    ref = int(np.argmax(mid.sum(axis=1)))
+    ref = int(np.argmax(mid.sum(axis=1))) if obs.midplane.any() else int(np.flatnonzero(mid.any(axis=1))[0])
     k = np.flatnonzero(mid[ref])
     roll = roll_from_midplane(np.repeat(partial[ref][None], len(k), 0), g.take(obs.image_mm)[ref, k], g.phantom_mm[ref, k])
     return ref, float(np.angle(np.exp(1j * roll).mean()))

@@ -11,7 +11,7 @@ import numpy as np
 from mapcal.config import CalibrationConfig, NoiseModel
 from mapcal.errors import Unobservable
 
-from .model import MeasurementSet, fisher_information
+from .model import MeasurementSet, fisher_information, residuals
 from .observations import Observations
 
 #: eigenvalues of the (Jacobi-scaled) information below this fraction of the largest carry no information: their
@@ -24,7 +24,8 @@ def inverse_information(info: np.ndarray) -> tuple[np.ndarray, bool]:
 
     Inverted by eigen-decomposition after Jacobi scaling (the mm and rad columns differ by ~1e3); directions
     without information get a huge but finite variance, so that a predicted SD, not an exception, says so."""
-    d = np.sqrt(np.maximum(np.diag(info), 1e-300))
+    diag = np.diag(info)
+    d = np.sqrt(np.where(diag > 0, diag, 1.0))  # a parameter with no information at all keeps its own scale
     lam, vec = np.linalg.eigh(info / d[:, None] / d[None, :])
     floor = RANK_TOL * max(lam[-1], 1e-300)
     deficient = bool(lam[0] <= floor)
@@ -56,10 +57,14 @@ def predicted_sd(cov: np.ndarray) -> PredictedSD:
 
 def fisher_covariance(obs: Observations, noise: NoiseModel, image_to_tcp: np.ndarray, element_mm) -> np.ndarray:
     """(6, 6) covariance bound of X (the element a nuisance parameter) from the Fisher information of ``obs`` under
-    the noise model, at the given X (mm) and element position (Base, mm): what any unbiased estimator using
-    these rows can at best reach."""
-    info = fisher_information(MeasurementSet.from_observations(obs, noise), image_to_tcp, np.asarray(element_mm, float))
-    return inverse_information(info)[0][:6, :6]
+    the noise model at the given X (mm) and element position (Base, mm), scaled by the reduced chi-square of the
+    rows' residuals there (as the joint fit scales its covariance): what an estimator using these rows can at
+    best reach, with the noise the rows show (a badly fitting X shows as a larger SD)."""
+    ms = MeasurementSet.from_observations(obs, noise)
+    element_mm = np.asarray(element_mm, float)
+    res, _ = residuals(ms, image_to_tcp, element_mm)
+    chi2 = float((res**2).sum()) / max(int((ms.weight > 0).sum()) - 9, 1)
+    return inverse_information(fisher_information(ms, image_to_tcp, element_mm))[0][:6, :6] * max(chi2, 1e-300)
 
 
 def _direction(v: np.ndarray) -> str:

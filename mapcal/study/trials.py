@@ -147,6 +147,12 @@ def bound_scores(obs_cal: Observations, noise: NoiseModel, score: Scorer, rng, d
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
+def calibration_config(cfg: StudyConfig, noise: NoiseModel) -> CalibrationConfig:
+    """The estimators' configuration in a trial: its noise model and the study's observability gate."""
+    return CalibrationConfig(noise=noise, max_sd_rotation_deg=cfg.max_sd_rotation_deg,
+                             max_sd_translation_mm=cfg.max_sd_translation_mm)
+
+
 def _attempt(method: str, fn, score, **score_kw) -> dict:
     """Run one estimator; a failure is a row with ``ok = 0`` and the error's first line, an observability refusal
     (Unobservable) one with ``ok = 0`` and "no result: <reason>"."""
@@ -178,7 +184,7 @@ def _fig7(spec: dict, cfg: StudyConfig) -> list[dict]:
     s = _model_sd(seg, cfg.segmentation_distribution, cfg.noise_floor_mm)
     noise = NoiseModel(lateral_mm=s, axial_mm=s, range_mm=s, elevation_mm=max(oop, cfg.noise_floor_mm),
                        midplane_mm=max(oop, cfg.noise_floor_mm))
-    ccfg = CalibrationConfig(noise=noise)
+    ccfg = calibration_config(cfg, noise)
     obs_cal = obs.select_poses(cal)
     m = np.isin(obs.pose, ev)
     score = Scorer(x_true, truth.element_in_base_mm, obs.base_to_tcp_mm[m], truth.image_mm[m])
@@ -204,7 +210,7 @@ def _fig8(spec: dict, cfg: StudyConfig) -> list[dict]:
     cal, ev = split_poses(rng, cfg.n_poses, cfg.n_calibration, cfg.n_evaluation)
     s = _model_sd(seg, cfg.segmentation_distribution, cfg.noise_floor_mm)
     noise = NoiseModel(lateral_mm=s, axial_mm=s, elevation_mm=s, range_mm=s, midplane_mm=max(oop, cfg.noise_floor_mm))
-    ccfg = CalibrationConfig(noise=noise)
+    ccfg = calibration_config(cfg, noise)
     obs_cal = obs.select_poses(cal)
     m = np.isin(obs.pose, ev) & (obs.point == 0)
     score = Scorer(x_true, truth.element_in_base_mm, obs.base_to_tcp_mm[m], truth.image_mm[m])
@@ -231,7 +237,7 @@ def _table1(spec: dict, cfg: StudyConfig) -> list[dict]:
     rng, bound_rng = trial_rngs(spec)
     sd = cfg.table1_noise_mm
     noise = NoiseModel(lateral_mm=sd, axial_mm=sd, elevation_mm=sd, range_mm=sd, midplane_mm=cfg.table1_midplane_mm)
-    ccfg = CalibrationConfig(noise=noise)
+    ccfg = calibration_config(cfg, noise)
     x_true, truth, dual, mono = _table1_data(cfg, rng, noise)
     calib = dual.point < 4
     score = Scorer(x_true, truth.element_in_base_mm, internal=dual.subset(calib), external=dual.subset(~calib))
