@@ -215,14 +215,24 @@ def fit_element(obs: Observations, noise: NoiseModel, image_to_tcp: np.ndarray) 
 def _result(method, obs, cfg, x, c=None, cov=None, notes=(), *, used=None, why=""):
     """The result of an estimator, or Unobservable when the predicted SD of X is above the configured limit.
 
-    ``cov`` (6, 6) is the estimator's own covariance of X; without one, the Fisher bound of the rows it used
-    (``used``, default all of ``obs``) at its estimate stands in (observability.fisher_covariance; a lower bound
-    for an estimator that is not efficient). ``why`` is the refusal's hint."""
+    ``cov`` (6, 6) is the estimator's own covariance of X. Without one (an estimator that is not efficient) the
+    prediction is its mean squared error to first order: the Fisher bound of the rows it used (``used``, default
+    all of ``obs``; observability.fisher_covariance) plus ``d d^T``, d its departure from the joint ML fit of those
+    rows started at its own X (what the data say X is). ``why`` is the refusal's hint."""
     c = fit_element(obs, cfg.noise, x) if c is None else c
     if cov is None:
-        cov = fisher_covariance(obs if used is None else used, cfg.noise, x, c)
-        notes = [*notes, "covariance: Cramér-Rao bound of the rows this estimator uses, scaled by their reduced "
-                 "chi-square at its X (its actual SD may be larger)"]
+        rows = obs if used is None else used
+        cov = fisher_covariance(rows, cfg.noise, x, c)
+        try:
+            best, _, _, _ = fit_joint(rows, cfg.noise, x, c)
+        except InputError:
+            best = x
+        d = np.concatenate([Rotation.from_matrix(x[:3, :3] @ best[:3, :3].T).as_rotvec(), x[:3, 3] - best[:3, 3]])
+        cov = cov + np.outer(d, d)
+        rot_deg, t_mm = np.degrees(np.linalg.norm(d[:3])), float(np.linalg.norm(d[3:]))
+        notes = [*notes, "covariance: Cramér-Rao bound of the rows this estimator uses (scaled by their reduced "
+                 f"chi-square at its X) plus its departure from their joint fit ({rot_deg:.3g}°, {t_mm:.3g} mm)"]
+        why = why or f"its X is {rot_deg:.2g}° and {t_mm:.2g} mm from the joint fit of the rows it uses (ml)"
     require_observable(cov, cfg, method, why)
     return CalibrationResult(
         method, x, c, unwhitened_residuals(obs, cfg.noise, x, c), len(obs), len(obs.group_ids()), cov, list(notes)
@@ -402,6 +412,17 @@ def image_spread_mm(rows: Observations) -> float:
     return float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))) if len(p) else 0.0
 
 
+def _flipped_starts(x0: np.ndarray, centre_mm: np.ndarray) -> list[np.ndarray]:
+    """``x0`` and ``x0`` turned by 180° about each image axis through ``centre_mm`` (the point's mean image
+    position, which keeps its TCP position): where the point barely moves in the image, the linear start can
+    land in the mirror minimum, and the refinement keeps the start with the smallest chi-square."""
+    out = [x0]
+    for axis in np.eye(3):
+        rot = x0[:3, :3] @ Rotation.from_rotvec(np.pi * axis).as_matrix()
+        out.append(make_transform(rot, x0[:3, 3] + x0[:3, :3] @ centre_mm - rot @ centre_mm))
+    return out
+
+
 def bxp_point(obs: Observations, cfg: CalibrationConfig, point: int) -> CalibrationResult:
     """BXp (paper eq. 1) from the acquisitions of one virtual point (``bxp_rows``): X and that point's Base position.
 
@@ -414,7 +435,8 @@ def bxp_point(obs: Observations, cfg: CalibrationConfig, point: int) -> Calibrat
         raise InputError(f"virtual point {point} has {len(rows)} acquisitions; BXp needs at least {BXP_MIN_ROWS}")
     x0, c0 = _linear_closed_form(rows)
     iso = NoiseModel(lateral_mm=1.0, axial_mm=1.0, elevation_mm=1.0, range_mm=1.0, midplane_mm=1.0)
-    x, c, cov, _ = fit_joint(rows, iso, x0, c0)
+    x, c, cov, _ = min((fit_joint(rows, iso, start, c0) for start in _flipped_starts(x0, rows.image_mm.mean(axis=0))),
+                       key=lambda fit: fit[3])
     mine = obs.point == point
     in_plane = 0 if (obs.full & mine).sum() >= BXP_MIN_ROWS else int((~obs.full & mine).sum())
     spread = image_spread_mm(rows)
