@@ -116,13 +116,16 @@ def run_cli(*args):
     return proc.returncode, proc.stdout, proc.stderr
 
 
-@pytest.mark.parametrize("method", ["bxp", "bxp[0]"])
-def test_cli_refusal_is_exit_2_and_one_line(method):
+@pytest.mark.parametrize("method, name, hint", [
+    ("bxp", "bxp[2]", "virtual point 2 barely moves in the image across pose groups"),
+    ("bxp[0]", "bxp[0]", "virtual point 0 barely moves in the image across pose groups"),
+    ("paper", "paper", "from the joint fit of the rows it uses"),
+])
+def test_cli_refusal_is_exit_2_and_one_line(method, name, hint):
     code, out, err = run_cli("calibrate", "--observations", str(REHEARSAL_CSV), "--method", method)
     assert code == 2 and out == ""
-    assert err.startswith("error: bxp[") and err.count("\n") == 1 and "Traceback" not in err
-    assert "is not determined" in err or "are not determined" in err
-    assert "barely moves in the image across pose groups" in err
+    assert err.startswith(f"error: {name}: X's ") and err.count("\n") == 1 and "Traceback" not in err
+    assert ("is not determined" in err or "are not determined" in err) and hint in err
 
 
 def test_cli_gate_is_configurable(tmp_path):

@@ -10,7 +10,8 @@
 - ``bxp``: the paper's BXp baseline from the virtual point with the largest image spread (``bxp[k]``: point k;
   ``bxp_per_point`` gives every point).
 
-Every estimator predicts the SD of X (its own covariance, or the Fisher bound of the rows it uses) and raises
+Every estimator predicts the SD of X (its own covariance, or the Fisher bound of the rows it uses plus its
+departure from their joint fit, ``_result``) and raises
 ``Unobservable`` with a one-line reason instead of returning X when that SD is above
 ``cfg.max_sd_rotation_deg`` / ``cfg.max_sd_translation_mm`` (observability.py).
 """

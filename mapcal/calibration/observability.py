@@ -1,6 +1,7 @@
 """Observability, one mechanism for every estimator: the predicted SD of X (from the covariance an estimator
-reports, or the Fisher information of the rows it uses) and the refusal when that SD is above the configured
-limit (``CalibrationConfig.max_sd_rotation_deg``, ``max_sd_translation_mm``)."""
+reports, or the Fisher information of the rows it uses; estimators._result) and the refusal, Unobservable with a
+one-line reason, when that SD is above the configured limit (``CalibrationConfig.max_sd_rotation_deg``,
+``max_sd_translation_mm``). ``inverse_information`` is also the Cramér-Rao bound's and the joint fit's inverse."""
 
 from __future__ import annotations
 
