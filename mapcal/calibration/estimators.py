@@ -123,8 +123,9 @@ def fit_joint(
     Returns X, c, the (9, 9) inverse information of [delta, t_X, c] (from the noise model, scaled by the
     reduced chi-square) and that chi-square. ``robust_loss`` reweights residuals (IRLS) beyond
     ``robust_scale`` sigmas; the covariance is then the M-estimator sandwich with the weights the fit converged
-    to (an outlier counts as much as its weight) and the chi-square is weighted by them. ``fix_x`` fits only c. A direction the data leave free gets a huge
-    variance (observability.inverse_information), which the estimators' observability gate refuses.
+    to (an outlier counts as much as its weight) and the chi-square is weighted by them. ``fix_x`` fits only c.
+    A direction the data leave free gets a huge variance (observability.inverse_information), which the
+    estimators' observability gate refuses.
     """
     ms = MeasurementSet.from_observations(obs, noise)
     free = slice(6, 9) if fix_x else slice(0, 9)
@@ -225,7 +226,7 @@ def _result(method, obs, cfg, x, c=None, cov=None, notes=(), *, used=None, why="
         rows = obs if used is None else used
         cov = fisher_covariance(rows, cfg.noise, x, c)
         try:
-            best, _, _, _ = fit_joint(rows, cfg.noise, x, c)
+            best, _, _, _ = fit_joint(rows, cfg.noise, x, c, robust_loss=cfg.robust_loss, robust_scale=cfg.robust_scale)
         except InputError:
             best = x
         d = np.concatenate([Rotation.from_matrix(x[:3, :3] @ best[:3, :3].T).as_rotvec(), x[:3, 3] - best[:3, 3]])
@@ -269,8 +270,8 @@ def image_poses(obs: Observations, cfg: CalibrationConfig, pairing: str = "star"
     """Full image poses per pose group: (groups, image_to_phantom (G, 4, 4) mm).
 
     Bi-plane: Arun registration of each group. Linear array (or mixed): partial registration, the roll of the
-    midplane group from its midplane rows (``_midplane_roll``), every other roll from screw invariants (``pairing`` "star" or the
-    paper's "chain"). Only the ``registrable`` groups are used.
+    midplane group from its midplane rows (``_midplane_roll``), every other roll from screw invariants
+    (``pairing`` "star" or the paper's "chain"). Only the ``registrable`` groups are used.
     """
     obs = registrable(obs)
     g = pose_groups(obs)
