@@ -12,7 +12,7 @@ from mapcal.calibration.observations import Observations
 from mapcal.calibration.registration import pose_groups, register_partial, register_points
 from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm, random_image_to_tcp, random_rotations, simulate
 from mapcal.config import CalibrationConfig, NoiseModel
-from mapcal.errors import InputError
+from mapcal.errors import InputError, Unobservable
 
 CFG = CalibrationConfig()
 
@@ -59,9 +59,16 @@ def test_noise_free_bxp_every_point(array):
 
 
 def test_bxp_is_biased_when_linear_points_are_off_plane():
+    """The in-plane assumption biases BXp; its predicted SD includes that bias, so the gate refuses it."""
     obs, truth = _dataset(8, "linear")
-    rot_deg, t_mm = transform_error(calibrate(obs, CFG, "bxp").image_to_tcp, truth.image_to_tcp)
+    with pytest.raises(Unobservable, match="linear-array rows taken as in-plane put X"):
+        calibrate(obs, CFG, "bxp")
+    loose = CFG.model_copy(update={"max_sd_rotation_deg": 180.0, "max_sd_translation_mm": 1000.0})
+    result = calibrate(obs, loose, "bxp")
+    rot_deg, t_mm = transform_error(result.image_to_tcp, truth.image_to_tcp)
     assert rot_deg > 0.05 or t_mm > 0.05
+    sd = np.sqrt(np.trace(result.covariance[3:, 3:]))
+    assert t_mm < 3 * sd  # the bias is in the predicted SD, not a silent error
 
 
 def test_arun_registration_errors():

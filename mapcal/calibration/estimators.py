@@ -214,6 +214,16 @@ def fit_element(obs: Observations, noise: NoiseModel, image_to_tcp: np.ndarray) 
     return c
 
 
+def _departure(rows: Observations, cfg: CalibrationConfig, x: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(6,) [rotation vector (rad, TCP frame), translation (mm)] of X relative to the joint ML fit of ``rows``
+    started at X itself (what those rows say X is; zero if that fit fails)."""
+    try:
+        best, _, _, _ = fit_joint(rows, cfg.noise, x, c, robust_loss=cfg.robust_loss, robust_scale=cfg.robust_scale)
+    except InputError:
+        return np.zeros(6)
+    return np.concatenate([Rotation.from_matrix(x[:3, :3] @ best[:3, :3].T).as_rotvec(), x[:3, 3] - best[:3, 3]])
+
+
 def _result(method, obs, cfg, x, c=None, cov=None, notes=(), *, used=None, why=""):
     """The result of an estimator, or Unobservable when the predicted SD of X is above the configured limit.
 
@@ -224,13 +234,8 @@ def _result(method, obs, cfg, x, c=None, cov=None, notes=(), *, used=None, why="
     c = fit_element(obs, cfg.noise, x) if c is None else c
     if cov is None:
         rows = obs if used is None else used
-        cov = fisher_covariance(rows, cfg.noise, x, c)
-        try:
-            best, _, _, _ = fit_joint(rows, cfg.noise, x, c, robust_loss=cfg.robust_loss, robust_scale=cfg.robust_scale)
-        except InputError:
-            best = x
-        d = np.concatenate([Rotation.from_matrix(x[:3, :3] @ best[:3, :3].T).as_rotvec(), x[:3, 3] - best[:3, 3]])
-        cov = cov + np.outer(d, d)
+        d = _departure(rows, cfg, x, c)
+        cov = fisher_covariance(rows, cfg.noise, x, c) + np.outer(d, d)
         rot_deg, t_mm = np.degrees(np.linalg.norm(d[:3])), float(np.linalg.norm(d[3:]))
         notes = [*notes, "covariance: Cramér-Rao bound of the rows this estimator uses (scaled by their reduced "
                  f"chi-square at its X) plus its departure from their joint fit ({rot_deg:.3g}°, {t_mm:.3g} mm)"]
@@ -439,17 +444,25 @@ def bxp_point(obs: Observations, cfg: CalibrationConfig, point: int) -> Calibrat
     iso = NoiseModel(lateral_mm=1.0, axial_mm=1.0, elevation_mm=1.0, range_mm=1.0, midplane_mm=1.0)
     x, c, cov, _ = min((fit_joint(rows, iso, start, c0) for start in _flipped_starts(x0, rows.image_mm.mean(axis=0))),
                        key=lambda fit: fit[3])
+    cov = cov[:6, :6]
     mine = obs.point == point
     in_plane = 0 if (obs.full & mine).sum() >= BXP_MIN_ROWS else int((~obs.full & mine).sum())
     spread = image_spread_mm(rows)
     why = (f"virtual point {point} barely moves in the image across pose groups (RMS spread {spread:.2g} mm over "
            f"{len(rows)} rows; bxp takes the point with the largest spread, ml every point)")
+    notes = [f"virtual point {point}: RMS image spread {spread:.3g} mm; covariance from its residuals"]
+    if in_plane:  # the assumption's error is not in the residuals: add BXp's departure from the joint fit of its rows
+        d = _departure(obs.subset(mine), cfg, x, c)
+        cov = cov + np.outer(d, d)
+        rot_deg, t_mm = np.degrees(np.linalg.norm(d[:3])), float(np.linalg.norm(d[3:]))
+        notes.append(f"linear-array rows taken as in-plane (paper assumption): {in_plane} of {len(rows)}; covariance "
+                     f"plus the departure from the joint fit of the point's rows ({rot_deg:.3g}°, {t_mm:.3g} mm)")
+        why = (f"virtual point {point}'s {in_plane} linear-array rows taken as in-plane put X {rot_deg:.2g}° and "
+               f"{t_mm:.2g} mm from the joint fit of its rows (RMS image spread {spread:.2g} mm; ml uses every point)")
     name = f"bxp[{point}]"
-    require_observable(cov[:6, :6], cfg, name, why)
-    notes = [f"linear-array rows taken as in-plane (paper assumption): {in_plane} of {len(rows)}"] if in_plane else []
-    notes.append(f"virtual point {point}: RMS image spread {spread:.3g} mm; covariance from its residuals")
+    require_observable(cov, cfg, name, why)
     return CalibrationResult(
-        name, x, c, unwhitened_residuals(rows, iso, x, c), len(rows), len(rows.group_ids()), cov[:6, :6], notes,
+        name, x, c, unwhitened_residuals(rows, iso, x, c), len(rows), len(rows.group_ids()), cov, notes,
     )
 
 
