@@ -139,11 +139,13 @@ def paper_code_poses(obs, cfg, roll_start: Callable | None = None):
 
 
 def paper_code(obs, cfg, roll_start: Callable | None = None):
-    """The authors' code (github hzhang61/us_calibration): all-pairs joint roll fit, their AX=XB fit."""
+    """The authors' code (github hzhang61/us_calibration): all-pairs joint roll fit, their AX=XB fit.
+
+    Through the estimators' observability gate (estimators._result): Unobservable above the configured SD."""
     from . import estimators as est
 
     est.check_observations(obs, cfg)
     groups, a = paper_code_poses(obs, cfg, roll_start)
     x0 = solve_handeye_poses(groups.base_to_tcp, a, "tsai", pairs="all")
     x = authors_axxb(groups.base_to_tcp, a, x0)
-    return est._result("paper-code", obs, cfg, x)
+    return est._result("paper-code", obs, cfg, x, used=est.registrable(obs))

@@ -46,6 +46,7 @@ from mapcal.calibration.observations import Observations
 from mapcal.calibration.paper_code import paper_code
 from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm, random_image_to_tcp, simulate
 from mapcal.config import CalibrationConfig, NoiseModel, StudyConfig
+from mapcal.errors import Unobservable
 
 SWEEPS = ("fig7", "fig8", "table1", "acoustic")  # sweep_id = index
 FIG7_METHODS = ("bxp", "ml")
@@ -197,10 +198,19 @@ def bound_scores(obs_cal: Observations, noise: NoiseModel, score: Scorer, rng, d
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
+def calibration_config(cfg: StudyConfig, noise: NoiseModel) -> CalibrationConfig:
+    """The estimators' configuration in a trial: its noise model and the study's observability gate."""
+    return CalibrationConfig(noise=noise, max_sd_rotation_deg=cfg.max_sd_rotation_deg,
+                             max_sd_translation_mm=cfg.max_sd_translation_mm)
+
+
 def _attempt(method: str, fn, score, **score_kw) -> dict:
-    """Run one estimator; a failure is a row with ``ok = 0`` and the error's first line."""
+    """Run one estimator; a failure is a row with ``ok = 0`` and the error's first line, an observability refusal
+    (Unobservable) one with ``ok = 0`` and "no result: <reason>"."""
     try:
         return {"method": method, "ok": 1, "error": "", **score(fn(), **score_kw)}
+    except Unobservable as exc:
+        return {"method": method, "ok": 0, "error": f"no result: {str(exc).splitlines()[0][:240]}"}
     except Exception as exc:  # an estimator that fails on a draw is reported, not hidden
         return {"method": method, "ok": 0, "error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"}
 
@@ -224,7 +234,7 @@ def _fig7(spec: dict, cfg: StudyConfig) -> list[dict]:
         image = obs0.image_mm.copy()
         image[:, :2] += err - mean_mm
         image[:, 2] += oop_err
-        return Observations.build(obs0.pose, obs0.point, obs0.tcp_pose, image)
+        return Observations.build(obs0.pose, obs0.point, obs0.tcp_pose, image, midplane=obs0.midplane)
 
     mean = _error_mean(seg, dist)
     obs, obs_ml = measured(0.0), measured(mean)
@@ -232,7 +242,7 @@ def _fig7(spec: dict, cfg: StudyConfig) -> list[dict]:
     s = _model_sd(seg, dist, cfg.noise_floor_mm)
     noise = NoiseModel(lateral_mm=s, axial_mm=s, range_mm=s, elevation_mm=max(oop, cfg.noise_floor_mm),
                        midplane_mm=max(oop, cfg.noise_floor_mm))
-    ccfg = CalibrationConfig(noise=noise)
+    ccfg = calibration_config(cfg, noise)
     obs_cal, obs_cal_ml = obs.select_poses(cal), obs_ml.select_poses(cal)
     m = np.isin(obs.pose, ev)
     score = Scorer(x_true, truth.element_in_base_mm, obs.base_to_tcp_mm[m], truth.image_mm[m])
@@ -256,14 +266,14 @@ def _fig8(spec: dict, cfg: StudyConfig) -> list[dict]:
         image, rng_mm = obs0.image_mm.copy(), obs0.range_mm + err[:, 1] - mean_mm
         image[:, 0] += err[:, 0] - mean_mm
         image[mid, 1] = rng_mm[mid]  # a midplane row reports axial = range, elevation 0
-        return Observations.build(obs0.pose, obs0.point, obs0.tcp_pose, image, rng_mm)
+        return Observations.build(obs0.pose, obs0.point, obs0.tcp_pose, image, rng_mm, mid)
 
     mean = _error_mean(seg, dist)
     obs, obs_ml = measured(0.0), measured(mean)
     cal, ev = split_poses(rng, cfg.n_poses, cfg.n_calibration, cfg.n_evaluation)
     s = _model_sd(seg, dist, cfg.noise_floor_mm)
     noise = NoiseModel(lateral_mm=s, axial_mm=s, elevation_mm=s, range_mm=s, midplane_mm=max(oop, cfg.noise_floor_mm))
-    ccfg = CalibrationConfig(noise=noise)
+    ccfg = calibration_config(cfg, noise)
     obs_cal, obs_cal_ml = obs.select_poses(cal), obs_ml.select_poses(cal)
     m = np.isin(obs.pose, ev) & (obs.point == 0)
     score = Scorer(x_true, truth.element_in_base_mm, obs.base_to_tcp_mm[m], truth.image_mm[m])
@@ -294,7 +304,7 @@ def _table1(spec: dict, cfg: StudyConfig) -> list[dict]:
     rng, bound_rng = trial_rngs(spec)
     sd = cfg.table1_noise_mm
     noise = NoiseModel(lateral_mm=sd, axial_mm=sd, elevation_mm=sd, range_mm=sd, midplane_mm=cfg.table1_midplane_mm)
-    ccfg = CalibrationConfig(noise=noise)
+    ccfg = calibration_config(cfg, noise)
     x_true, truth, dual, mono = _table1_data(cfg, rng, noise)
     calib = dual.point < 4
     score = Scorer(x_true, truth.element_in_base_mm, internal=dual.subset(calib), external=dual.subset(~calib))
