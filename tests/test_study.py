@@ -295,3 +295,14 @@ def test_an_observability_refusal_is_a_no_result_row():
         assert by[method]["ok"] == 0 and by[method]["error"].startswith(f"no result: {method}"), by[method]
         assert "not determined" in by[method]["error"] and "accuracy_mm" not in by[method]
     assert by["bound"]["ok"] == 1
+
+
+def test_docs_study_summary_is_what_its_trials_csv_gives():
+    """docs/study/summary.md's verdicts are regenerated, word for word, from docs/study/trials.csv."""
+    from pathlib import Path
+
+    from mapcal.study.report import Table, verdict_block, verdict_text
+
+    docs = Path(__file__).resolve().parent.parent / "docs" / "study"
+    t = Table(read_trials_csv(docs / "trials.csv"))
+    assert verdict_text(t).strip() + "\n" == verdict_block((docs / "summary.md").read_text(encoding="utf-8"))

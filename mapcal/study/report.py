@@ -669,6 +669,11 @@ VERDICT_INTRO = ("Verdicts with the paper's eq. 16 accuracy (the norm of the mea
                  "authors' code draws.\n")
 
 
+def verdict_text(t: Table) -> str:
+    """The "What reproduces" section's text for trials ``t``: the introduction, the verdict table, the sentences."""
+    return "\n".join([VERDICT_INTRO, *verdicts(t, all_claims(t))])
+
+
 def verdict_block(summary: str) -> str:
     """The "What reproduces" section of a summary.md (without its heading): the words README quotes."""
     start = summary.index("## What reproduces\n") + len("## What reproduces\n")
@@ -698,7 +703,7 @@ def write_outputs(out: Path, rows: list[dict], study_cfg, meta: dict) -> dict:
             f"{meta.get('executor')} (load average {meta.get('load', '?')}).\n"]
     if "fig7" in studies or "fig8" in studies:
         claims = all_claims(t)
-        text += ["## What reproduces\n", VERDICT_INTRO, *verdicts(t, claims),
+        text += ["## What reproduces\n", verdict_text(t),
                  "## The paper's claims in detail\n", *claim_sections(claims),
                  "## The same claims with the authors' code's accuracy (the norm of the mean |error| per axis)\n",
                  *verdicts(t, all_claims(t, "accuracy_abs_mm"))[:-1], "",
