@@ -76,6 +76,10 @@ class CalibrationConfig(Section):
     robust_scale: float = Field(3.0, gt=0, le=100, description="residual (in sigmas) where the robust loss bends")
     pure_translation_tol_deg: float = Field(0.1, gt=0, le=5)
     holdout_fraction: float = Field(0.5, gt=0, lt=1, description="share of pose groups held out for evaluation")
+    max_sd_rotation_deg: float = Field(1.0, gt=0, le=180, description="an estimator whose predicted SD of X's "
+                                       "rotation (worst axis) is above this returns no X but the reason")
+    max_sd_translation_mm: float = Field(1.0, gt=0, le=1000, description="the same limit for X's translation "
+                                         "(worst direction)")
 
 
 # -------------------------------------------------------------------------------------------- acoustics
@@ -440,10 +444,18 @@ class StudyConfig(Section):
     fig8_scales: list[float] = Field([1.0, 2.0, 3.0], min_length=1, max_length=20, description="phantom scale")
     fig8_errors_mm: list[float] = Field([0.5, 1.0], min_length=1, max_length=20, description="Fig 8: each error "
                                         "(segmentation, then out-of-plane) alone at these SDs")
-    segmentation_distribution: Literal["normal", "uniform"] = Field(
-        "normal", description="segmentation error: N(0, s) as the paper states, or U[0, s) as its authors' code draws")
+    segmentation_distribution: list[Literal["normal", "uniform"]] = Field(
+        ["normal", "uniform"], min_length=1, max_length=2,
+        description="segmentation error distributions, a sweep dimension of Figs 7-8: N(0, s) as the paper states, "
+                    "U[0, s) as its authors' code draws (one name or a list)")
     noise_floor_mm: float = Field(1e-3, gt=0, le=1, description="smallest SD the estimators' noise model and the "
                                   "bound use (for an error-free axis)")
+    max_sd_rotation_deg: float = Field(180.0, gt=0, le=180, description="the estimators' observability gate in "
+                                       "the study (as calibration.max_sd_rotation_deg): above it a row is 'no result'; "
+                                       "the default refuses only an X the data do not determine at all, since the "
+                                       "study measures the errors")
+    max_sd_translation_mm: float = Field(1000.0, gt=0, le=1000, description="the same for X's translation "
+                                         "(as calibration.max_sd_translation_mm)")
     bound_draws: int = Field(256, ge=8, le=100000, description="X errors drawn from the Cramer-Rao covariance to "
                              "score an efficient estimator")
     table1_noise_mm: float = Field(0.5, gt=0, le=20, description="Table 1 analogue: segmentation SD, every axis")
@@ -456,8 +468,15 @@ class StudyConfig(Section):
                                          "SNR at the reference depth (acquisition.snr_db)")
     acoustic_repeats: int = Field(3, ge=1, le=10000, description="acoustic mode: draws per cell (--quick: 1)")
 
+    @field_validator("segmentation_distribution", mode="before")
+    @classmethod
+    def _one_or_more(cls, value):
+        return [value] if isinstance(value, str) else value
+
     @model_validator(mode="after")
     def _consistent(self):
+        if len(set(self.segmentation_distribution)) != len(self.segmentation_distribution):
+            raise ValueError(f"study.segmentation_distribution lists a distribution twice: {self.segmentation_distribution}")
         if self.n_calibration + self.n_evaluation > self.n_poses:
             raise ValueError(f"study.n_calibration + study.n_evaluation ({self.n_calibration} + {self.n_evaluation}) must be "
                              f"<= study.n_poses ({self.n_poses})")

@@ -3,27 +3,38 @@
 
 - ``ml``: joint maximum-likelihood fit of X and the element position to every acquisition (default);
 - ``base-aligned``: closed form from the virtual phantom's Base-aligned axes;
-- ``paper``: the paper's pipeline (per-pose registration, invariant roll recovery by consecutive pairs,
-  Tsai-Lenz AX=XB over all pairs);
+- ``paper``: the paper's pipeline with eq. 14 as printed (per-pose registration, invariant roll recovery by
+  consecutive pairs, Tsai-Lenz AX=XB over all pairs);
+- ``paper-code``: the authors' published code (paper_code.py: rolls fitted jointly over all pose pairs, then
+  their AX=XB least squares over all pairs), started from mapcal's star estimate;
 - ``tsai``, ``park``, ``daniilidis``, ``horaud``, ``andreff``: per-pose registration (star invariant recovery
   for linear arrays), then that AX=XB solver over all pose pairs;
-- ``bxp``: the paper's BXp baseline for virtual point 0 alone (``bxp_per_point`` gives every point).
+- ``bxp``: the paper's BXp baseline from the virtual point with the largest image spread (``bxp[k]``: point k;
+  ``bxp_per_point`` gives every point).
+
+Every estimator predicts the SD of X (its own covariance, or the Fisher bound of the rows it uses plus its
+departure from their joint fit, ``_result``) and raises
+``Unobservable`` with a one-line reason instead of returning X when that SD is above
+``cfg.max_sd_rotation_deg`` / ``cfg.max_sd_translation_mm`` (observability.py).
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mapcal.config import CalibrationConfig, NoiseModel
-from mapcal.errors import InputError
+from mapcal.errors import InputError, Unobservable
 
 from .geometry import apply, make_transform
 from .invariants import recover_rolls
 from .model import MeasurementSet, residuals, update
+from .observability import fisher_covariance, inverse_information, require_observable
 from .observations import Observations, check_pure_translations
+from .paper_code import paper_code
 from .registration import pose_groups, register_partial, register_points, roll_from_midplane, roll_transform
 
 MIN_POSE_GROUPS = 3
@@ -114,7 +125,10 @@ def fit_joint(
 
     Returns X, c, the (9, 9) inverse information of [delta, t_X, c] (from the noise model, scaled by the
     reduced chi-square) and that chi-square. ``robust_loss`` reweights residuals (IRLS) beyond
-    ``robust_scale`` sigmas. ``fix_x`` fits only c.
+    ``robust_scale`` sigmas; the covariance is then the M-estimator sandwich with the weights the fit converged
+    to (an outlier counts as much as its weight) and the chi-square is weighted by them. ``fix_x`` fits only c.
+    A direction the data leave free gets a huge variance (observability.inverse_information), which the
+    estimators' observability gate refuses.
     """
     ms = MeasurementSet.from_observations(obs, noise)
     free = slice(6, 9) if fix_x else slice(0, 9)
@@ -171,15 +185,17 @@ def fit_joint(
             lam *= 10.0
             if lam > 1e12:
                 break
+    w = np.where(ms.weight > 0, weights(res), 0.0).ravel()  # the weights the fit converged to (1: linear loss)
     j = jac.reshape(-1, 9)[:, free]
-    used = ms.weight.ravel() > 0
-    dof = max(int(used.sum()) - j.shape[1], 1)
-    chi2 = float((res**2).sum() / dof)
-    info = j.T @ j
-    if np.linalg.cond(info) > 1e14:
-        raise InputError("the calibration is unobservable from this pose set (rank-deficient information matrix)")
+    n_used = int((ms.weight > 0).sum())
+    chi2 = float((w * res.ravel() ** 2).sum() / max(float(w.sum()) - j.shape[1], 1.0))
     cov = np.zeros((9, 9))
-    cov[free, free] = np.linalg.inv(info) * max(chi2, 1e-300)
+    h_inv = inverse_information((j * w[:, None]).T @ j)[0]
+    if robust_loss == "linear":
+        cov[free, free] = h_inv * max(chi2, 1e-300)
+    else:  # M-estimator sandwich: H^-1 (sum (w r)^2 J^T J) H^-1, H = J^T W J; outliers count by their weight
+        meat = (j * ((w * res.ravel()) ** 2)[:, None]).T @ j
+        cov[free, free] = h_inv @ meat @ h_inv * n_used / max(n_used - j.shape[1], 1)
     return x, c, cov, chi2
 
 
@@ -201,8 +217,33 @@ def fit_element(obs: Observations, noise: NoiseModel, image_to_tcp: np.ndarray) 
     return c
 
 
-def _result(method, obs, cfg, x, c=None, cov=None, notes=()):
+def _departure(rows: Observations, cfg: CalibrationConfig, x: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(6,) [rotation vector (rad, TCP frame), translation (mm)] of X relative to the joint ML fit of ``rows``
+    started at X itself (what those rows say X is; zero if that fit fails)."""
+    try:
+        best, _, _, _ = fit_joint(rows, cfg.noise, x, c, robust_loss=cfg.robust_loss, robust_scale=cfg.robust_scale)
+    except InputError:
+        return np.zeros(6)
+    return np.concatenate([Rotation.from_matrix(x[:3, :3] @ best[:3, :3].T).as_rotvec(), x[:3, 3] - best[:3, 3]])
+
+
+def _result(method, obs, cfg, x, c=None, cov=None, notes=(), *, used=None, why=""):
+    """The result of an estimator, or Unobservable when the predicted SD of X is above the configured limit.
+
+    ``cov`` (6, 6) is the estimator's own covariance of X. Without one (an estimator that is not efficient) the
+    prediction is its mean squared error to first order: the Fisher bound of the rows it used (``used``, default
+    all of ``obs``; observability.fisher_covariance) plus ``d d^T``, d its departure from the joint ML fit of those
+    rows started at its own X (what the data say X is). ``why`` is the refusal's hint."""
     c = fit_element(obs, cfg.noise, x) if c is None else c
+    if cov is None:
+        rows = obs if used is None else used
+        d = _departure(rows, cfg, x, c)
+        cov = fisher_covariance(rows, cfg.noise, x, c) + np.outer(d, d)
+        rot_deg, t_mm = np.degrees(np.linalg.norm(d[:3])), float(np.linalg.norm(d[3:]))
+        notes = [*notes, "covariance: Cramér-Rao bound of the rows this estimator uses (scaled by their reduced "
+                 f"chi-square at its X) plus its departure from their joint fit ({rot_deg:.3g}°, {t_mm:.3g} mm)"]
+        why = why or f"its X is {rot_deg:.2g}° and {t_mm:.2g} mm from the joint fit of the rows it uses (ml)"
+    require_observable(cov, cfg, method, why)
     return CalibrationResult(
         method, x, c, unwhitened_residuals(obs, cfg.noise, x, c), len(obs), len(obs.group_ids()), cov, list(notes)
     )
@@ -237,8 +278,8 @@ def image_poses(obs: Observations, cfg: CalibrationConfig, pairing: str = "star"
     """Full image poses per pose group: (groups, image_to_phantom (G, 4, 4) mm).
 
     Bi-plane: Arun registration of each group. Linear array (or mixed): partial registration, the roll of the
-    first group with a 3-D row from that row, every other roll from screw invariants (``pairing`` "star" or the
-    paper's "chain"). Only the ``registrable`` groups are used.
+    midplane group from its midplane rows (``_midplane_roll``), every other roll from screw invariants
+    (``pairing`` "star" or the paper's "chain"). Only the ``registrable`` groups are used.
     """
     obs = registrable(obs)
     g = pose_groups(obs)
@@ -255,10 +296,12 @@ def image_poses(obs: Observations, cfg: CalibrationConfig, pairing: str = "star"
 
 
 def _midplane_roll(obs: Observations, g, partial: np.ndarray) -> tuple[int, float]:
-    """The first group with a 3-D row (a midplane or bi-plane row) and the roll (rad) those rows give its
-    partial pose (paper eq. 23)."""
-    mid = g.take(obs.full.astype(float), fill=0.0) > 0
-    ref = int(np.flatnonzero(mid.any(axis=1))[0])
+    """The reference group and the roll (rad) its 3-D rows give its partial pose (paper eq. 23): the group with
+    the most midplane rows; without a midplane row among ``g``'s groups (a mixed table, whose midplane group has
+    too few rows to register), the first group with a bi-plane row."""
+    rows = obs.midplane if obs.midplane.any() else obs.full
+    mid = g.take(rows.astype(float), fill=0.0) > 0
+    ref = int(np.argmax(mid.sum(axis=1))) if obs.midplane.any() else int(np.flatnonzero(mid.any(axis=1))[0])
     k = np.flatnonzero(mid[ref])
     roll = roll_from_midplane(np.repeat(partial[ref][None], len(k), 0), g.take(obs.image_mm)[ref, k], g.phantom_mm[ref, k])
     return ref, float(np.angle(np.exp(1j * roll).mean()))
@@ -298,7 +341,7 @@ def base_aligned(obs: Observations, cfg: CalibrationConfig) -> CalibrationResult
     """Closed form: X's rotation from R_A = R_B R_X averaged on SO(3), then a linear solve for t_X and c."""
     check_observations(obs, cfg)
     x, c = _base_aligned_solution(obs, cfg)
-    return _result("base-aligned", obs, cfg, x, c)
+    return _result("base-aligned", obs, cfg, x, c, used=registrable(obs))
 
 
 def joint_ml(obs: Observations, cfg: CalibrationConfig) -> CalibrationResult:
@@ -320,11 +363,11 @@ def _handeye_method(name: str, pairing: str = "star", label: str | None = None):
 
         groups, a = image_poses(obs, cfg, pairing)
         x = handeye.solve_handeye_poses(groups.base_to_tcp, a, name, pairs="all")
-        return _result(label or name, obs, cfg, x)
+        return _result(label or name, obs, cfg, x, used=registrable(obs))
 
     estimator.__name__ = label or name
     estimator.__doc__ = (
-        "The paper's pipeline: per-pose registration, rolls from invariants by consecutive pairs, Tsai-Lenz."
+        "The paper's eq. 14 as printed (Zhang et al. 2018): rolls from consecutive pose pairs, then Tsai-Lenz."
         if pairing == "chain"
         else f"Per-pose registration (rolls from invariants), then {name} AX=XB over all pose pairs."
     )
@@ -332,11 +375,12 @@ def _handeye_method(name: str, pairing: str = "star", label: str | None = None):
 
 
 def _as_in_plane(obs: Observations) -> Observations:
-    """The paper's BXp assumption for linear-array rows: the point is in the midplane (elevation 0)."""
+    """The paper's BXp assumption for linear-array rows: the point is in the midplane (elevation 0). Every row
+    of the result is a 3-D row (none marked midplane: BXp's isotropic model uses axial, not range)."""
     image = obs.image_mm.copy()
     partial = ~obs.full
     image[partial, 1], image[partial, 2] = obs.range_mm[partial], 0.0
-    return Observations.build(obs.pose, obs.point, obs.tcp_pose, image, obs.range_mm)
+    return Observations.build(obs.pose, obs.point, obs.tcp_pose, image, obs.range_mm, np.zeros(len(obs), bool))
 
 
 def _linear_closed_form(rows: Observations) -> tuple[np.ndarray, np.ndarray]:
@@ -355,40 +399,106 @@ def _linear_closed_form(rows: Observations) -> tuple[np.ndarray, np.ndarray]:
     return make_transform(rot, t[:3]), t[3:]
 
 
+BXP_MIN_ROWS = 4
+
+
+def bxp_rows(obs: Observations, point: int) -> Observations:
+    """The rows BXp uses for one virtual point, all 3-D: its rows with a measured 3-D position (bi-plane and
+    midplane rows) when it has at least ``BXP_MIN_ROWS``, else every row with linear-array rows taken as in-plane
+    (the paper's assumption; where the point barely moves in the image, that assumption's elevation error alone
+    turns X by many degrees)."""
+    rows = obs.subset(obs.point == point)
+    measured = rows.subset(rows.full)
+    if len(measured) >= BXP_MIN_ROWS:
+        return Observations.build(measured.pose, measured.point, measured.tcp_pose, measured.image_mm,
+                                  measured.range_mm, np.zeros(len(measured), bool))
+    return _as_in_plane(rows)
+
+
+def image_spread_mm(rows: Observations) -> float:
+    """RMS distance (mm) of the rows' image positions (n, 3) from their mean: how much the point moves in the
+    image across pose groups, which is what determines X's rotation in BXp."""
+    p = rows.image_mm
+    return float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))) if len(p) else 0.0
+
+
+def _flipped_starts(x0: np.ndarray, centre_mm: np.ndarray) -> list[np.ndarray]:
+    """``x0`` and ``x0`` turned by 180° about each image axis through ``centre_mm`` (the point's mean image
+    position, which keeps its TCP position): where the point barely moves in the image, the linear start can
+    land in the mirror minimum, and the refinement keeps the start with the smallest chi-square."""
+    out = [x0]
+    for axis in np.eye(3):
+        rot = x0[:3, :3] @ Rotation.from_rotvec(np.pi * axis).as_matrix()
+        out.append(make_transform(rot, x0[:3, 3] + x0[:3, :3] @ centre_mm - rot @ centre_mm))
+    return out
+
+
 def bxp_point(obs: Observations, cfg: CalibrationConfig, point: int) -> CalibrationResult:
-    """BXp (paper eq. 1) from the acquisitions of one virtual point: X and that point's Base position.
+    """BXp (paper eq. 1) from the acquisitions of one virtual point (``bxp_rows``): X and that point's Base position.
 
     Linear start (R_B R_X p + R_B t_X - c = -t_B is linear in vec R_X, t_X, c), projection onto SO(3), then the
-    isotropic least-squares refinement. Linear-array rows are taken as in-plane (the paper's assumption).
+    isotropic least-squares refinement, whose covariance (scaled by the residuals) is the predicted SD the
+    observability gate checks. Unobservable when that SD is above the configured limit.
     """
-    rows = _as_in_plane(obs.subset(obs.point == point))
-    if len(rows) < 4:
-        raise InputError(f"virtual point {point} has {len(rows)} acquisitions; BXp needs at least 4")
+    rows = bxp_rows(obs, point)
+    if len(rows) < BXP_MIN_ROWS:
+        raise InputError(f"virtual point {point} has {len(rows)} acquisitions; BXp needs at least {BXP_MIN_ROWS}")
     x0, c0 = _linear_closed_form(rows)
     iso = NoiseModel(lateral_mm=1.0, axial_mm=1.0, elevation_mm=1.0, range_mm=1.0, midplane_mm=1.0)
-    full = Observations.build(rows.pose, rows.point, rows.tcp_pose, rows.image_mm)  # every row 3-D, isotropic
-    x, c, cov, _ = fit_joint(full, iso, x0, c0)
+    x, c, cov, _ = min((fit_joint(rows, iso, start, c0) for start in _flipped_starts(x0, rows.image_mm.mean(axis=0))),
+                       key=lambda fit: fit[3])
+    cov = cov[:6, :6]
+    mine = obs.point == point
+    in_plane = 0 if (obs.full & mine).sum() >= BXP_MIN_ROWS else int((~obs.full & mine).sum())
+    spread = image_spread_mm(rows)
+    why = (f"virtual point {point} barely moves in the image across pose groups (RMS spread {spread:.2g} mm over "
+           f"{len(rows)} rows; bxp takes the point with the largest spread, ml every point)")
+    notes = [f"virtual point {point}: RMS image spread {spread:.3g} mm; covariance from its residuals"]
+    if in_plane:  # the assumption's error is not in the residuals: add BXp's departure from the joint fit of its rows
+        d = _departure(obs.subset(mine), cfg, x, c)
+        cov = cov + np.outer(d, d)
+        rot_deg, t_mm = np.degrees(np.linalg.norm(d[:3])), float(np.linalg.norm(d[3:]))
+        notes.append(f"linear-array rows taken as in-plane (paper assumption): {in_plane} of {len(rows)}; covariance "
+                     f"plus the departure from the joint fit of the point's rows ({rot_deg:.3g}°, {t_mm:.3g} mm)")
+        why = (f"virtual point {point}'s {in_plane} linear-array rows taken as in-plane put X {rot_deg:.2g}° and "
+               f"{t_mm:.2g} mm from the joint fit of its rows (RMS image spread {spread:.2g} mm; ml uses every point)")
+    name = f"bxp[{point}]"
+    require_observable(cov, cfg, name, why)
     return CalibrationResult(
-        f"bxp[{point}]", x, c, unwhitened_residuals(full, iso, x, c), len(rows), len(rows.group_ids()),
-        None, ["linear-array rows taken as in-plane (paper assumption)"] if obs.is_linear else [],
+        name, x, c, unwhitened_residuals(rows, iso, x, c), len(rows), len(rows.group_ids()), cov, notes,
     )
 
 
-def bxp_per_point(obs: Observations, cfg: CalibrationConfig) -> dict[int, CalibrationResult]:
+def bxp_best_point(obs: Observations) -> int:
+    """The virtual point with the largest image spread over the rows BXp would use (``image_spread_mm``)."""
+    points = [int(k) for k in np.unique(obs.point)]
+    spread = [image_spread_mm(r) if len(r := bxp_rows(obs, k)) >= BXP_MIN_ROWS else -1.0 for k in points]
+    return points[int(np.argmax(spread))]
+
+
+def bxp_per_point(obs: Observations, cfg: CalibrationConfig) -> dict[int, CalibrationResult | Unobservable]:
+    """BXp for every virtual point: its result, or the Unobservable refusal."""
     check_pure_translations(obs, cfg.pure_translation_tol_deg)
-    return {int(k): bxp_point(obs, cfg, int(k)) for k in np.unique(obs.point)}
+    out = {}
+    for k in np.unique(obs.point):
+        try:
+            out[int(k)] = bxp_point(obs, cfg, int(k))
+        except Unobservable as exc:
+            out[int(k)] = exc
+    return out
 
 
 def bxp(obs: Observations, cfg: CalibrationConfig) -> CalibrationResult:
-    """The paper's BXp baseline from virtual point 0 alone (linear-array rows taken as in-plane)."""
+    """The paper's BXp baseline from the virtual point with the largest image spread (``bxp[k]``: point k)."""
     check_pure_translations(obs, cfg.pure_translation_tol_deg)
-    return bxp_point(obs, cfg, int(np.min(obs.point)))
+    return bxp_point(obs, cfg, bxp_best_point(obs))
 
 
 METHODS = {
     "ml": joint_ml,
     "base-aligned": base_aligned,
     "paper": _handeye_method("tsai", pairing="chain", label="paper"),
+    "paper-code": paper_code,
     **{name: _handeye_method(name) for name in HANDEYE_METHODS},
     "bxp": bxp,
 }
@@ -396,7 +506,14 @@ DEFAULT_METHOD = "ml"
 
 
 def calibrate(obs: Observations, cfg: CalibrationConfig, method: str | None = None) -> CalibrationResult:
+    """X by ``method`` (a METHODS name, or ``bxp[k]``: BXp from virtual point k). InputError for unusable input,
+    Unobservable (an InputError) when the method's predicted SD of X is above the configured limit."""
     method = method or cfg.method
+    if (m := re.fullmatch(r"bxp\[(\d+)\]", method)) is not None:
+        check_pure_translations(obs, cfg.pure_translation_tol_deg)
+        if int(m[1]) not in obs.point:
+            raise InputError(f"{method}: the table has no virtual point {m[1]} (points {sorted(set(obs.point.tolist()))})")
+        return bxp_point(obs, cfg, int(m[1]))
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     return METHODS[method](obs, cfg)
