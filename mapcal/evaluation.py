@@ -45,7 +45,9 @@ def evaluate(obs: Observations, config: Config, truth: dict | None, seed: int) -
                          tre_mm=target_registration_error(result.image_to_tcp, truth_x))
         methods[name] = entry
     if cfg.method not in results:
-        raise InputError(f"the default method {cfg.method!r} failed: {methods[cfg.method]['error']}")
+        entry = methods[cfg.method]
+        raise InputError(f"the default method {cfg.method!r} {'gave no result' if entry['refused'] else 'failed'}: "
+                         f"{entry['error']}")
     cal_ids, eval_ids = holdout_split(obs, cfg.holdout_fraction, seed)
     held = obs.select_poses(eval_ids)
     held_full = held.subset(held.full)

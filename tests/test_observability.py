@@ -275,3 +275,10 @@ def test_robust_covariance_matches_the_empirical_sd_with_outliers(loss):
         sds.append(np.sqrt(np.diag(result.covariance)))
     ratio = np.mean(sds, axis=0) / np.sqrt(np.mean(np.square(errors), axis=0))
     assert np.all((ratio > 1 / 1.6) & (ratio < 1.6)), ratio
+
+
+def test_a_refused_default_method_stops_the_evaluation_with_its_reason(rehearsal):
+    obs, truth = rehearsal
+    config = config_from_dict({"calibration": {"method": "bxp"}})
+    with pytest.raises(InputError, match=r"the default method 'bxp' gave no result: bxp\[2\]: X's rotation"):
+        evaluate(obs, config, truth, seed=0)
