@@ -150,7 +150,9 @@ def test_paper_code_and_ml_on_paper_like_linear_tables():
     from mapcal.calibration.metrics import target_registration_error
     from mapcal.config import CalibrationConfig, NoiseModel
 
-    ccfg = CalibrationConfig(noise=NoiseModel(lateral_mm=0.5, axial_mm=0.5, elevation_mm=0.5, range_mm=0.5, midplane_mm=0.05))
+    # the study's gate (refuse only an X the data do not determine at all): this test measures the errors
+    ccfg = CalibrationConfig(noise=NoiseModel(lateral_mm=0.5, axial_mm=0.5, elevation_mm=0.5, range_mm=0.5, midplane_mm=0.05),
+                             max_sd_rotation_deg=180.0, max_sd_translation_mm=1000.0)
     tre = {"paper-code": [], "ml": [], "paper": []}
     for seed in range(8):
         obs, x = _paper_like_table(seed)
