@@ -149,7 +149,7 @@ def _parse_cell(text: str, column: str, row: int) -> float:
 
 
 def read_observations_csv(path: str | os.PathLike) -> Observations:
-    """Read an observations table (interfaces.md). Raises InputError naming the problem."""
+    """Read an observations table (docs/formats.md). Raises InputError naming the problem."""
     path = input_file(path, "observations file")
     try:
         text = path.read_text(encoding="utf-8-sig")
