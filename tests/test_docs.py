@@ -10,7 +10,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 LINK = re.compile(r"!?\[(?:[^\[\]]|\[[^\]]*\])*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
-FENCE = re.compile(r"^(```|~~~).*?^\1", re.S | re.M)
+FENCE = re.compile(r"^(```|~~~).*?^\1", re.DOTALL | re.MULTILINE)
 CODE = re.compile(r"`[^`\n]*`")
 
 
@@ -51,7 +51,7 @@ def broken_links(files: list[Path], root: Path = ROOT) -> list[str]:
     bad = []
     for f in files:
         for target in LINK.findall(_prose(f.read_text(encoding="utf-8"))):
-            if re.match(r"^[a-z][a-z0-9+.-]*:", target, re.I):  # http:, https:, mailto:, ...
+            if re.match(r"^[a-z][a-z0-9+.-]*:", target, re.IGNORECASE):  # http:, https:, mailto:, ...
                 continue
             path_part, _, anchor = target.partition("#")
             dest = (f.parent / path_part).resolve() if path_part else f
@@ -97,7 +97,7 @@ def test_configuration_md_is_what_the_typed_config_generates():
     text = render()
     assert DOC.read_text(encoding="utf-8") == text, "docs/configuration.md is out of date: python -m mapcal.config_doc"
     # every section and key of the typed config is documented, with its default
-    for name, field in Config.model_fields.items():
+    for name in Config.model_fields:
         assert f"## `[{name}]`" in text
         section = getattr(Config(), name)
         for key in type(section).model_fields:
