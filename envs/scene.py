@@ -25,8 +25,9 @@ from dm_control import mjcf  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from mapcal.config import Config, ProbeConfig, RigConfig, SimulationConfig  # noqa: E402
+from mapcal.resources import asset_path  # noqa: E402
 
-ASSETS = Path(__file__).resolve().parent.parent / "assets" / "ur5"
+ASSETS = asset_path("ur5.xml").parent
 ROBOT_FILES = {"ur5": ASSETS / "ur5.xml", "ur5e": ASSETS / "ur5e.xml"}
 PROBE_FILE = ASSETS / "probe.xml"
 ARM_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",

@@ -12,6 +12,7 @@ import numpy as np
 from mapcal.config import load_config
 from mapcal.errors import InputError
 from mapcal.fileio import atomic_write_json, atomic_write_text, output_directory, output_file
+from mapcal.resources import config_path
 
 
 def _observations_path(args) -> Path:
@@ -51,7 +52,7 @@ def calibrate_command(args) -> int:
     return 0
 
 
-DEFAULT_SIM_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sim.toml"  # the repository's copy
+DEFAULT_SIM_CONFIG = config_path("sim.toml")  # the checkout's or the installed copy
 
 
 def _config_text(path) -> str:
