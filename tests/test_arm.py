@@ -242,7 +242,7 @@ def test_encoder_noise_gives_expected_error():
 
 def test_dh_error_gives_expected_error_and_physical_model_is_perturbed_dh():
     sigma_m, sigma_rad = 5e-4, 5e-4
-    errs, preds = [], []
+    errs = []
     for seed in range(8):
         arm = make_arm(seed=seed, dh_error_m=sigma_m, dh_error_rad=sigma_rad)
         q = arm.true_q()

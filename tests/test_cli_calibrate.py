@@ -2,8 +2,6 @@
 kind of bad input exit status 2 and a one-line message."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,10 +11,7 @@ from mapcal.calibration.observations import Observations, observations_to_csv_te
 from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm, random_image_to_tcp, simulate
 from mapcal.config import NoiseModel
 
-
-def run_cli(*args, cwd=None):
-    proc = subprocess.run([sys.executable, "-m", "mapcal.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=120)
-    return proc.returncode, proc.stdout, proc.stderr
+from conftest import run_cli
 
 
 @pytest.fixture(scope="module")

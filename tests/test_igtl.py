@@ -2,13 +2,9 @@
 run with --igtl PORT, whose run.mha is checked too); bad options and a busy port exit 2 before anything moves."""
 
 import json
-import os
 import socket
-import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pyigtl
@@ -22,8 +18,7 @@ from mapcal.errors import InputError
 from mapcal.export import pixel_to_image_mm, thumbnail_geometry
 from mapcal.igtl import IgtlStreamer, NullStreamer, open_streamer
 
-ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+from conftest import run_cli as mapcal
 F32 = dict(rtol=1e-6, atol=1e-4)  # OpenIGTLink sends float32 (mm, up to ~600)
 
 
@@ -162,12 +157,6 @@ def test_fan_out_calls_every_sink_and_closes_them_all():
     with pytest.raises(RuntimeError):
         fan.close()
     assert calls[-2:] == [("rerun", "close"), ("igtl", "close")]
-
-
-def mapcal(*args, timeout=300):
-    proc = subprocess.run([sys.executable, "-m", "mapcal.cli", *args], capture_output=True, text=True, cwd=ROOT,
-                          env=ENV, timeout=timeout)
-    return proc.returncode, proc.stdout, proc.stderr
 
 
 def test_cli_refuses_bad_igtl_options_before_anything_moves(tmp_path):

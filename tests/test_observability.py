@@ -6,9 +6,6 @@ tests/data/rehearsal_seed0_*: the default rehearsal (`mapcal rehearse --seed 0`,
 commit 20fba1d: its observations.csv (rewritten with the midplane column), its truth, and its ml calibration."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,7 +21,7 @@ from mapcal.config import CalibrationConfig, NoiseModel, config_from_dict, load_
 from mapcal.errors import InputError, Unobservable
 from mapcal.evaluation import evaluate, holdout_split
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT, run_cli
 DATA = ROOT / "tests" / "data"
 REHEARSAL_CSV = DATA / "rehearsal_seed0_observations.csv"
 CFG = load_config(ROOT / "configs" / "sim.toml").calibration
@@ -110,12 +107,6 @@ def test_evaluation_shows_a_refusal_as_no_result(rehearsal):
 
 
 # ----------------------------------------------------------------------------------------------- the CLI
-def run_cli(*args):
-    proc = subprocess.run([sys.executable, "-m", "mapcal.cli", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=300)
-    return proc.returncode, proc.stdout, proc.stderr
-
-
 @pytest.mark.parametrize("method, name, hint", [
     ("bxp", "bxp[2]", "virtual point 2 barely moves in the image across pose groups"),
     ("bxp[0]", "bxp[0]", "virtual point 0 barely moves in the image across pose groups"),

@@ -2,14 +2,12 @@
 
 import contextlib
 import json
-import os
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,18 +18,11 @@ from mapcal.errors import InputError
 from mapcal.hardware import NpzDirectoryReceiver, RigStopped, check_workspace
 from mapcal.config import BackendConfig
 
-ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+from conftest import ENV, ROOT, run_cli as mapcal
 SMALL = """
 [protocol]
 steps = 3
 """
-
-
-def mapcal(*args, timeout=600):
-    proc = subprocess.run([sys.executable, "-m", "mapcal.cli", *args], capture_output=True, text=True,
-                          cwd=ROOT, env=ENV, timeout=timeout)
-    return proc.returncode, proc.stdout, proc.stderr
 
 
 @pytest.fixture(scope="module")

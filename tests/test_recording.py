@@ -2,7 +2,6 @@
 size, resumed sessions, the real arm's DH links, channel-data images and arrivals, and `mapcal view`."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -19,16 +18,9 @@ from mapcal.dataset import RunDirectory
 from mapcal.recording import (ACQUISITION, MIDPLANE, ROBOT_TIME, DhLinks, Recorder, arrival_samples, envelope_image,
                               grpc_url, next_segment, segment_files)
 
-ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+from conftest import ENV, ROOT, run_cli as mapcal
 SMALL = "[protocol]\nsteps = 2\n"  # 8 orientations x 5 points = 40 acquisitions
 ARM_LINKS = ("shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link")
-
-
-def mapcal(*args, env=None, timeout=600):
-    proc = subprocess.run([sys.executable, "-m", "mapcal.cli", *args], capture_output=True, text=True, cwd=ROOT,
-                          env=env or ENV, timeout=timeout)
-    return proc.returncode, proc.stdout, proc.stderr
 
 
 def read_rrd(path) -> tuple[dict, list]:

@@ -1,0 +1,23 @@
+"""Shared test helpers: the checkout's root, the environment for subprocesses, and the one CLI runner.
+
+Subprocesses import mapcal from this checkout (``PYTHONPATH`` = the repository root first) and render
+headless (``MUJOCO_GL=egl`` unless set). Import the helpers with ``from conftest import ROOT, ENV, run_cli``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
+       "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+
+
+def run_cli(*args, cwd=ROOT, env=None, timeout=600) -> tuple[int, str, str]:
+    """Run ``python -m mapcal.cli ARGS`` to the end; (exit status, stdout, stderr)."""
+    proc = subprocess.run([sys.executable, "-m", "mapcal.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env=env or ENV, timeout=timeout)
+    return proc.returncode, proc.stdout, proc.stderr
