@@ -13,7 +13,9 @@ S = the CAD image pose in the flange frame), so a pure rotation in E pivots the 
 from __future__ import annotations
 
 import os
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
+from pathlib import Path
 
 if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
     os.environ["MUJOCO_GL"] = "egl"  # headless: before mujoco/dm_control pick a GL backend
@@ -29,6 +31,7 @@ from mapcal.resources import asset_path  # noqa: E402
 ASSETS = asset_path("ur5.xml").parent
 ROBOT_FILES = {"ur5": ASSETS / "ur5.xml", "ur5e": ASSETS / "ur5e.xml"}
 PROBE_FILE = ASSETS / "probe.xml"
+SCENE_FILE = ASSETS / "scene.xml"  # the default rig, loadable by MuJoCo itself
 ARM_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
               "wrist_1_joint", "wrist_2_joint", "wrist_3_joint")
 ARM_ACTUATORS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
@@ -179,84 +182,71 @@ def _array_sites(probe_model, probe_cfg: ProbeConfig, S_m: np.ndarray) -> None:
     put("geom", "convex_window", T @ back, [chord_half, 0.0004, cvx.elevation_height_mm / 2e3])
 
 
-def _add_environment(root, rig: RigConfig) -> None:
-    """Table, tank (floor + 4 walls), water, element on its post, lights and cameras."""
-    root.visual.headlight.ambient = [0.25, 0.25, 0.25]
-    root.visual.headlight.diffuse = [0.5, 0.5, 0.5]
-    getattr(root.visual, "global").offwidth = 1600
-    getattr(root.visual, "global").offheight = 1200
-    root.visual.quality.shadowsize = 4096
-    root.asset.add("texture", name="grid", type="2d", builtin="checker", width=512, height=512,
-                   rgb1=[0.32, 0.34, 0.36], rgb2=[0.26, 0.28, 0.30])
-    root.asset.add("material", name="table", texture="grid", texrepeat=[8, 8], reflectance=0.05)
-    root.asset.add("material", name="glass", rgba=[0.75, 0.85, 0.95, 0.22], specular=0.8, shininess=0.9)
-    root.asset.add("material", name="water", rgba=[0.25, 0.5, 0.85, 0.28])
-    root.asset.add("material", name="steel", rgba=[0.6, 0.6, 0.62, 1.0], specular=0.6)
-    root.asset.add("material", name="pzt", rgba=[0.9, 0.7, 0.2, 1.0])
-    wb = root.worldbody
+def _load_mjcf(path: Path) -> mjcf.RootElement:
+    """An MJCF file as a dm_control element tree, without its ``<attach>`` elements, their ``<model>`` assets and
+    the frames left empty: the composition attaches those parts itself (arm, probe) with ``mjcf`` attach."""
+    tree = ET.parse(path)
+    for dropped in (lambda parent, child: child.tag == "attach" or (parent.tag, child.tag) == ("asset", "model"),
+                    lambda parent, child: child.tag == "frame" and len(child) == 0):
+        for parent in list(tree.getroot().iter()):
+            for child in [c for c in parent if dropped(parent, c)]:
+                parent.remove(child)
+    return mjcf.from_xml_string(ET.tostring(tree.getroot(), encoding="unicode"), model_dir=str(path.parent))
+
+
+def _fit_environment(root, rig: RigConfig) -> None:
+    """Size and place what the config sets in scene.xml's environment (metres): table and mounting plate
+    (tank_wall_m), tank floor, walls and water, the element on its post (element_m, element_axis,
+    post_radius_m) and the "tank" camera that looks at it. For the default config every value is the file's."""
     w = rig.tank_wall_m
-    wb.add("light", name="key", pos=[0.6, -0.8, 1.8], dir=[-0.2, 0.5, -1.0], directional=False,
-           diffuse=[0.7, 0.7, 0.7], castshadow=True)
-    wb.add("light", name="fill", pos=[-0.5, 0.8, 1.5], dir=[0.3, -0.4, -1.0], diffuse=[0.3, 0.3, 0.3],
-           castshadow=False)
-    wb.add("geom", name="table", type="plane", size=[1.5, 1.5, 0.05], pos=[0, 0, -w], material="table")
-    # the robot's mounting plate (the Base frame is its top face, z = 0)
-    wb.add("geom", name="robot_plate", type="cylinder", size=[0.1, w / 2], pos=[0, 0, -w / 2],
-           material="steel", contype=0, conaffinity=0)
+    root.find("geom", "table").pos = [0, 0, -w]
+    plate = root.find("geom", "robot_plate")  # the robot's mounting plate (the Base frame is its top face, z = 0)
+    plate.size, plate.pos = [0.1, w / 2], [0, 0, -w / 2]
 
     cx, cy, cz = rig.tank_floor_centre_m
     lx, ly, lz = (s / 2 for s in rig.tank_inner_size_m)
     hz = (rig.tank_inner_size_m[2] + w) / 2  # walls from the floor's underside to the rim
     zc = cz - w + hz
-    tank = wb.add("body", name="tank", pos=[cx, cy, cz])
-    tank.add("geom", name="tank_floor", type="box", size=[lx + w, ly + w, w / 2], pos=[0, 0, -w / 2],
-             material="glass", group=1)
+    root.find("body", "tank").pos = [cx, cy, cz]
     for name, pos, size in (
+        ("tank_floor", [0, 0, -w / 2], [lx + w, ly + w, w / 2]),
         ("tank_wall_px", [lx + w / 2, 0, zc - cz], [w / 2, ly + w, hz]),
         ("tank_wall_nx", [-lx - w / 2, 0, zc - cz], [w / 2, ly + w, hz]),
         ("tank_wall_py", [0, ly + w / 2, zc - cz], [lx, w / 2, hz]),
         ("tank_wall_ny", [0, -ly - w / 2, zc - cz], [lx, w / 2, hz]),
+        ("water", [0, 0, rig.water_level_m / 2], [lx, ly, rig.water_level_m / 2]),
     ):
-        tank.add("geom", name=name, type="box", size=size, pos=pos, material="glass", group=1)
-    wl = rig.water_level_m
-    tank.add("geom", name="water", type="box", size=[lx, ly, wl / 2], pos=[0, 0, wl / 2], material="water",
-             contype=0, conaffinity=0, group=1)
+        geom = root.find("geom", name)
+        geom.size, geom.pos = size, pos
 
     # element: PZT disc facing element_axis, in a small holder on a post from the tank floor
     e = np.asarray(rig.element_m, float)
     axis = np.asarray(rig.element_axis, float)
     axis /= np.linalg.norm(axis)
-    R = Rotation.align_vectors([axis], [[0.0, 0.0, 1.0]])[0].as_matrix()
+    q = _quat_wxyz(Rotation.align_vectors([axis], [[0.0, 0.0, 1.0]])[0].as_matrix())
     holder_r, holder_half = 0.003, 0.004
     holder_c = e - axis * (holder_half + 0.0002)
     post_top = holder_c[2] - holder_r * 0.5
     pr = rig.post_radius_m
     post_len = post_top - cz
-    stand = wb.add("body", name="element_stand", pos=[holder_c[0], holder_c[1], cz])
+    origin = np.array([holder_c[0], holder_c[1], cz])
+    root.find("body", "element_stand").pos = origin
+    post = root.find("geom", "post")
     if post_len > 1e-4:
-        stand.add("geom", name="post", type="cylinder", size=[pr, post_len / 2], pos=[0, 0, post_len / 2],
-                  material="steel")
-    stand.add("geom", name="post_foot", type="cylinder", size=[3 * pr, 0.002], pos=[0, 0, 0.002],
-              material="steel")
-    q = _quat_wxyz(R)
-    stand.add("geom", name="element_holder", type="cylinder", size=[holder_r, holder_half],
-              pos=holder_c - [holder_c[0], holder_c[1], cz], quat=q, material="steel")
-    stand.add("geom", name="element_disc", type="cylinder", size=[5e-4, 1e-4],
-              pos=e - [holder_c[0], holder_c[1], cz] - axis * 1e-4, quat=q, material="pzt")
-    stand.add("site", name="element", pos=e - [holder_c[0], holder_c[1], cz], quat=q, size=[0.001],
-              rgba=[1, 0, 0, 1], group=4)
+        post.size, post.pos = [pr, post_len / 2], [0, 0, post_len / 2]
+    else:
+        post.remove()
+    root.find("geom", "post_foot").size = [3 * pr, 0.002]
+    for kind, name, pos, size in (("geom", "element_holder", holder_c - origin, [holder_r, holder_half]),
+                                  ("geom", "element_disc", e - origin - axis * 1e-4, [5e-4, 1e-4]),
+                                  ("site", "element", e - origin, [0.001])):
+        el = root.find(kind, name)
+        el.pos, el.quat, el.size = pos, q, size
 
-    # cameras: whole rig; close-up of probe head and element through the tank wall; side view along +y
-    root.asset.add("texture", name="sky", type="skybox", builtin="gradient", rgb1=[0.42, 0.5, 0.6],
-                   rgb2=[0.08, 0.09, 0.11], width=512, height=3072)
-    target = np.array([0.3, 0.0, 0.2])
-    eye = np.array([1.25, -0.95, 0.78])
-    wb.add("camera", name="rig", pos=eye, xyaxes=_xyaxes(eye, target), fovy=42)
     look = e + np.array([-0.015, 0.0, 0.0])
     eye = look + np.array([0.07, -0.25, 0.06])
-    wb.add("camera", name="tank", pos=eye, xyaxes=_xyaxes(eye, look), fovy=30)
-    eye = np.array([0.35, -1.6, 0.45])
-    wb.add("camera", name="side", pos=eye, xyaxes=_xyaxes(eye, [0.35, 0.0, 0.3]), fovy=45)
+    camera = root.find("camera", "tank")
+    camera.pos, camera.xyaxes = eye, _xyaxes(eye, look)
 
 
 def build_scene(config: Config | None = None, mount_error: np.ndarray | None = None) -> Scene:
@@ -270,9 +260,9 @@ def build_scene(config: Config | None = None, mount_error: np.ndarray | None = N
     if E.shape != (4, 4) or not np.allclose(E[:3, :3].T @ E[:3, :3], np.eye(3), atol=1e-9):
         raise ValueError("mount_error must be a 4x4 rigid transform (mm)")
 
-    arm = mjcf.from_path(str(ROBOT_FILES[rig.robot]))
+    arm = _load_mjcf(ROBOT_FILES[rig.robot])  # without the probe its file attaches at the CAD pose
     prefix = arm.model
-    probe = mjcf.from_path(str(PROBE_FILE))
+    probe = _load_mjcf(PROBE_FILE)
 
     cad = cad_image_to_tcp_mm(rig)
     T_ft = tcp_in_flange(rig)
@@ -294,12 +284,8 @@ def build_scene(config: Config | None = None, mount_error: np.ndarray | None = N
     for key in arm.find_all("key"):
         key.remove()
 
-    root = mjcf.RootElement(model="mapcal_rig")
-    root.compiler.angle = "radian"
-    root.option.timestep = 0.002
-    root.option.integrator = "implicitfast"
-    root.option.cone = "elliptic"
-    _add_environment(root, rig)
+    root = _load_mjcf(SCENE_FILE)  # option, visual, materials, lights, cameras; the environment at its defaults
+    _fit_environment(root, rig)
     root.attach(arm)
     root.keyframe.add("key", name="home", qpos=home_q, ctrl=home_q)
 

@@ -37,6 +37,7 @@
   </default>
 
   <asset>
+    <model name="probe" file="probe.xml"/>
     <material name="ur_blue" rgba="0.49 0.678 0.8 1"/>
     <material name="ur_grey" rgba="0.75 0.75 0.75 1"/>
     <material name="ur_black" rgba="0.08 0.08 0.08 1"/>
@@ -106,6 +107,11 @@
                   <!-- DH frame 6 = Tz(d6): the tool flange (ur_rtde TCP with zero TCP offset). -->
                   <site name="flange" pos="0 0 0.0996"/>
                   <site name="attachment_site" pos="0 0 0.0996"/>
+                  <!-- The TRUS probe (probe.xml) on its clamp, at the attachment site: the nominal (CAD) mount.
+                       envs/scene.py re-attaches it with the simulated mount error; delete this frame for the bare arm. -->
+                  <frame pos="0 0 0.0996">
+                    <attach model="probe" body="mount" prefix="probe/"/>
+                  </frame>
                 </body>
               </body>
             </body>

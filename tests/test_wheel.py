@@ -1,0 +1,48 @@
+"""The wheel is a real install: built from this checkout, installed with its dependencies into a fresh venv
+(mapcal itself only from the wheel: no editable install, no system site-packages, no PYTHONPATH), then a short
+rehearsal from an empty folder finds the packaged models and default config."""
+
+import os
+import subprocess
+import sys
+import zipfile
+
+import pytest
+
+from conftest import ROOT
+
+pytestmark = pytest.mark.slow
+TINY = "[protocol]\nsteps = 2\nn_points = 4\n[recording]\nenabled = false\n[sequence]\nenabled = false\n"
+
+
+def test_wheel_installs_into_a_fresh_venv_and_rehearses_from_another_folder(tmp_path):
+    wheels = tmp_path / "wheels"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", str(ROOT), "-w", str(wheels)],
+                   check=True, timeout=300)
+    (wheel,) = wheels.glob("mapcal-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for name in ("ur5.xml", "ur5e.xml", "probe.xml", "scene.xml"):
+        assert f"mapcal/_data/assets/ur5/{name}" in names
+    assert {"mapcal/_data/configs/sim.toml", "mapcal/_data/configs/ur5.toml", "envs/scene.py"} <= names
+
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    py = venv / "bin" / "python"
+    subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", str(wheel)], check=True,
+                   timeout=600)
+
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    (work / "tiny.toml").write_text(TINY)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
+    env["MUJOCO_GL"] = os.environ.get("MUJOCO_GL", "egl")
+    where = subprocess.run([str(py), "-c", "import mapcal, mapcal.resources as r; print(mapcal.__file__); "
+                            "print(r.config_path('sim.toml')); print(r.asset_path('scene.xml'))"],
+                           cwd=work, env=env, capture_output=True, text=True, check=True, timeout=120).stdout.split()
+    assert all(str(venv) in w for w in where), where  # mapcal, its config and its models all from the venv
+    assert all(os.path.isfile(w) for w in where[1:])
+
+    proc = subprocess.run([str(venv / "bin" / "mapcal"), "rehearse", "--config", "tiny.toml", "--out", "run",
+                           "--quiet"], cwd=work, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert (work / "run" / "calibration.json").is_file() and (work / "run" / "observations.csv").is_file()
