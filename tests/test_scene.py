@@ -5,6 +5,8 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import itertools  # noqa: E402
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
@@ -12,7 +14,7 @@ import pytest  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from envs.kinematics import fk_dh  # noqa: E402
-from envs.scene import ROBOT_FILES, build_scene, collisions, pose_to_matrix, render  # noqa: E402
+from envs.scene import ROBOT_FILES, SCENE_FILE, build_scene, collisions, pose_to_matrix, render  # noqa: E402
 from mapcal.config import Config, RigConfig  # noqa: E402
 
 UR5E_HOME = (2.847593, -1.624783, 2.009746, -1.955759, -1.570796, -1.864796)
@@ -164,3 +166,72 @@ def test_render_headless(ur5_scene):
     assert img.shape == (120, 160, 3) and img.dtype == np.uint8
     assert img.std() > 10 and len(np.unique(img.reshape(-1, 3), axis=0)) > 50
     assert render(ur5_scene, data, 160, 120, camera="tank").std() > 3
+
+
+# ------------------------------------------------------------------------- the rig as a file (scene.xml)
+ATTACHMENT_FRAMES = {"ur5/", "ur5/probe/"}  # dm_control's empty attachment bodies (no geoms, mass, joints)
+BEFORE = Path(__file__).parent / "data" / "scene_default_before.json"  # the default rig composed before scene.xml
+
+
+def _poses(model, q):
+    """World poses at joint angles q: bodies {name: (pos, quat)}, sites {name: (pos, mat)}, geoms [(pos, mat)]."""
+    data = mujoco.MjData(model)
+    data.qpos[:] = q
+    mujoco.mj_kinematics(model, data)
+    bodies = {model.body(i).name: np.r_[data.xpos[i], data.xquat[i]] for i in range(model.nbody)}
+    sites = {model.site(i).name: np.r_[data.site_xpos[i], data.site_xmat[i]] for i in range(model.nsite)}
+    return bodies, sites, np.c_[data.geom_xpos, data.geom_xmat]
+
+
+def test_scene_file_is_the_composed_default_rig(ur5_scene):
+    """MuJoCo's own loader on assets/ur5/scene.xml gives the rig build_scene() composes for the default config:
+    the same bodies, sites and geoms (in the same order, same type, size, material colour, collision bits),
+    at the same world poses (home and random joint angles) to 1e-12, the same masses, joints and actuators."""
+    file_model = mujoco.MjModel.from_xml_path(str(SCENE_FILE))
+    model = ur5_scene.model
+    names = {model.body(i).name for i in range(model.nbody)}
+    assert {file_model.body(i).name for i in range(file_model.nbody)} == names - ATTACHMENT_FRAMES
+    assert (file_model.ngeom, file_model.nsite, file_model.njnt, file_model.nu, file_model.ncam, file_model.nlight) \
+        == (model.ngeom, model.nsite, model.njnt, model.nu, model.ncam, model.nlight) == (49, 6, 6, 6, 3, 2)
+    for field in ("geom_type", "geom_rgba", "geom_contype", "geom_conaffinity", "geom_group", "jnt_range",
+                  "actuator_gainprm", "actuator_biasprm", "actuator_forcerange", "cam_fovy"):
+        assert np.array_equal(getattr(file_model, field), getattr(model, field)), field
+    assert np.abs(file_model.geom_size - model.geom_size).max() < 1e-12
+    named = [(model.geom(i).name, file_model.geom(i).name) for i in range(model.ngeom) if "unnamed" not in model.geom(i).name]
+    assert len(named) == 27 and all(a == b for a, b in named)
+    for name in names - ATTACHMENT_FRAMES:
+        assert file_model.body(name).mass[0] == model.body(name).mass[0], name
+        assert np.allclose(file_model.body(name).inertia, model.body(name).inertia, rtol=0, atol=1e-15), name
+    rng = np.random.default_rng(3)
+    for q in (ur5_scene.home_q, *rng.uniform(-np.pi, np.pi, (5, 6))):
+        (b1, s1, g1), (b2, s2, g2) = _poses(file_model, q), _poses(model, q)
+        assert max(np.abs(b1[n] - b2[n]).max() for n in b1) < 1e-12
+        assert s1.keys() == s2.keys() and max(np.abs(s1[n] - s2[n]).max() for n in s1) < 1e-12
+        assert np.abs(g1 - g2).max() < 1e-12
+    assert np.allclose(file_model.cam_pos, model.cam_pos, rtol=0, atol=1e-12)
+
+
+def test_composed_default_rig_is_the_one_before_scene_xml(ur5_scene):
+    """The default rig composed from scene.xml is the one the Python-only composition built (tests/data, saved
+    before the change): every body, site and geom at home at the same pose, every geom the same size, 1e-12."""
+    before = json.loads(BEFORE.read_text())
+    bodies, sites, geoms = _poses(ur5_scene.model, ur5_scene.home_q)
+    assert bodies.keys() == before["bodies"].keys() and sites.keys() == before["sites"].keys()
+    assert max(np.abs(bodies[n] - before["bodies"][n]).max() for n in bodies) < 1e-12
+    assert max(np.abs(sites[n] - before["sites"][n]).max() for n in sites) < 1e-12
+    m = ur5_scene.model
+    assert [g[0] for g in before["geoms"]] == [m.geom(i).name for i in range(m.ngeom)]
+    old = np.array([g[1:] for g in before["geoms"]], float)
+    assert np.array_equal(old[:, 0], m.geom_type)
+    assert np.abs(old[:, 1:4] - m.geom_size).max() < 1e-12 and np.abs(old[:, 4:] - geoms).max() < 1e-12
+
+
+def test_config_still_moves_the_element_and_resizes_the_tank():
+    """What the config sets is fitted into the file's rig: a moved element (its site), a deeper tank, no post."""
+    rig = RigConfig(element_m=(0.46, 0.03, 0.0015), tank_inner_size_m=(0.5, 0.4, 0.35), water_level_m=0.3)
+    scene = build_scene(Config(rig=rig))
+    data = scene.make_data()
+    assert np.allclose(data.site("element").xpos, rig.element_m, atol=1e-12)
+    assert np.allclose(scene.model.geom("tank_wall_px").size, [0.005, 0.21, 0.18], atol=1e-12)
+    assert np.allclose(scene.model.geom("water").size[2], 0.15, atol=1e-12)
+    assert "post" not in {scene.model.geom(i).name for i in range(scene.model.ngeom)}

@@ -45,13 +45,14 @@
         <body name="head" gravcomp="1">
           <geom class="probe_visual" size="0.010 0.0275" pos="0 0 0.2425"/>
           <geom class="probe_visual" type="sphere" size="0.010" pos="0 0 0.27"/>
-          <!-- Acoustic windows of the two arrays (visual only; envs/scene.py sizes and places them from the config). -->
-          <geom name="linear_window" class="probe_visual" type="box" material="array_orange" size="0.0192 0.0004 0.002" pos="0.0097 0 0.22" quat="0.5 -0.5 -0.5 -0.5"/>
-          <geom name="convex_window" class="probe_visual" type="box" material="array_orange" size="0.0128 0.0004 0.002" pos="0.0077 0 0.22" quat="0 0.7071067811865476 0.7071067811865476 0"/>
+          <!-- Acoustic windows of the two arrays (visual only; envs/scene.py sizes and places them from the config;
+               the values here are those of the default config, ProbeConfig()). -->
+          <geom name="linear_window" class="probe_visual" type="box" material="array_orange" size="0.019185 0.0004 0.002" pos="0.0096 0 0.22" quat="0.5 -0.5 -0.5 -0.5"/>
+          <geom name="convex_window" class="probe_visual" type="box" material="array_orange" size="0.01 0.0004 0.002" pos="0.0076 0 0.22" quat="0 0.7071067811865476 0.7071067811865476 0"/>
           <geom name="head_collision" class="probe_collision" size="0.0105" fromto="0 0 0.19 0 0 0.27"/>
           <!-- CAD image frame: (10, 0, 220) mm, rotation vector -1.2092·(1, 1, 1) rad: x_img = z, y_img = x, z_img = y. -->
           <site name="image" pos="0.010 0 0.220" quat="0.5 -0.5 -0.5 -0.5"/>
-          <site name="linear_array" type="box" size="0.0192 0.0002 0.002" pos="0.010 0 0.220" quat="0.5 -0.5 -0.5 -0.5"/>
+          <site name="linear_array" type="box" size="0.019185 0.0002 0.002" pos="0.010 0 0.220" quat="0.5 -0.5 -0.5 -0.5"/>
           <site name="convex_array" pos="0.008 0 0.220" quat="0 0.7071067811865476 0.7071067811865476 0"/>
         </body>
       </body>
