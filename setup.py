@@ -17,7 +17,8 @@ class BuildPyWithData(build_py):
         root = Path(__file__).resolve().parent
         for folder, patterns in DATA.items():
             target = Path(self.build_lib, "mapcal", "_data", folder)
-            target.mkdir(parents=True, exist_ok=True)
+            shutil.rmtree(target, ignore_errors=True)  # no file a previous build left behind
+            target.mkdir(parents=True)
             for pattern in patterns:
                 for src in sorted((root / folder).glob(pattern)):
                     shutil.copyfile(src, target / src.name)

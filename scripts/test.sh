@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# Install everything the test suite needs (Debian packages for headless rendering, the package with its test
-# extra) and run the whole suite. Used by the README and by .ci/run.
+# Install everything the test suite needs (Debian packages for headless rendering, the package with its dev
+# extra: the test dependencies, ruff, mypy), lint, and run the whole suite (arguments go to pytest: e.g.
+# `bash scripts/test.sh -m "not slow"` is the fast lane). Used by the README and by .ci/run; see docs/development.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/system-packages.sh
-python3 -m pip install -q --disable-pip-version-check -e '.[test]'
+python3 -m pip install -q --disable-pip-version-check -e '.[dev]'
+python3 -m ruff check mapcal envs tests scripts
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 exec python3 -m pytest "$@"

@@ -3,6 +3,7 @@
 rehearsal from an empty folder finds the packaged models and default config."""
 
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -16,9 +17,15 @@ TINY = "[protocol]\nsteps = 2\nn_points = 4\n[recording]\nenabled = false\n[sequ
 
 
 def test_wheel_installs_into_a_fresh_venv_and_rehearses_from_another_folder(tmp_path):
-    wheels = tmp_path / "wheels"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", str(ROOT), "-w", str(wheels)],
-                   check=True, timeout=300)
+    # nothing of this checkout may leak in: no PYTHONPATH (an egg-info on it would make pip skip mapcal), and the
+    # wheel built from a clean copy of the tree (an in-tree build/ keeps files of earlier builds)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
+    env["MUJOCO_GL"] = os.environ.get("MUJOCO_GL", "egl")
+    source, wheels = tmp_path / "source", tmp_path / "wheels"
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(".git", "build", "*.egg-info", "__pycache__", "runs",
+                                                                ".pytest_cache", ".hypothesis", "*-out"))
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", str(source), "-w", str(wheels)],
+                   env=env, check=True, timeout=300)
     (wheel,) = wheels.glob("mapcal-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     for name in ("ur5.xml", "ur5e.xml", "probe.xml", "scene.xml"):
@@ -26,16 +33,15 @@ def test_wheel_installs_into_a_fresh_venv_and_rehearses_from_another_folder(tmp_
     assert {"mapcal/_data/configs/sim.toml", "mapcal/_data/configs/ur5.toml", "envs/scene.py"} <= names
 
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], env=env, check=True, timeout=120)
     py = venv / "bin" / "python"
-    subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", str(wheel)], check=True,
-                   timeout=600)
+    # dependencies from the package index as usual (no .pyc compilation: it is most of the install time)
+    subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", "--no-compile",
+                    str(wheel)], env=env, check=True, timeout=900)
 
     work = tmp_path / "elsewhere"
     work.mkdir()
     (work / "tiny.toml").write_text(TINY)
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
-    env["MUJOCO_GL"] = os.environ.get("MUJOCO_GL", "egl")
     where = subprocess.run([str(py), "-c", "import mapcal, mapcal.resources as r; print(mapcal.__file__); "
                             "print(r.config_path('sim.toml')); print(r.asset_path('scene.xml'))"],
                            cwd=work, env=env, capture_output=True, text=True, check=True, timeout=120).stdout.split()
