@@ -27,6 +27,8 @@ from mapcal.config import Config
 from mapcal.dataset import Acquisition, RunDirectory
 from mapcal.fileio import atomic_save_npz, load_npz
 
+pytestmark = pytest.mark.slow  # end-to-end: real processes, servers and runs
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl"}
 ROOT_USER = os.geteuid() == 0  # root writes anywhere; /proc is a folder nobody can create files in

@@ -389,6 +389,7 @@ def _files(rd):
     return sorted(os.listdir(rd.path / "acquisitions"))
 
 
+@pytest.mark.slow
 def test_sigkill_at_a_random_moment_then_resume(tmp_path):
     n = 150
     rd = RunDirectory.create(tmp_path / "r", config_toml=CONFIG_TOML, config_json=CONFIG_JSON, plan_json={},

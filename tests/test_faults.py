@@ -22,6 +22,8 @@ import pytest
 
 from mapcal.dataset import RunDirectory
 
+pytestmark = pytest.mark.slow  # end-to-end: real processes, servers and runs
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 EXIT_WITHIN_S = 5.0

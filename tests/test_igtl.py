@@ -170,6 +170,7 @@ def test_cli_refuses_bad_igtl_options_before_anything_moves(tmp_path):
         assert not out.exists()
 
 
+@pytest.mark.slow
 def test_rehearsal_streams_live_and_writes_a_replayable_sequence(tmp_path):
     """A steps = 2 rehearsal (40 acquisitions) with --igtl PORT: a pyigtl client on loopback gets a
     ProbeToReference and an ImageToReference for every midplane sample and acquisition (CAD X), then once more

@@ -33,6 +33,7 @@ def rehearsal(tmp_path_factory):
     return out, stdout
 
 
+@pytest.mark.slow
 def test_rehearsal_runs_the_whole_protocol(rehearsal):
     out, stdout = rehearsal
     run = RunDirectory.open(out)
@@ -50,6 +51,7 @@ def test_rehearsal_runs_the_whole_protocol(rehearsal):
     assert "X error against truth" in stdout
 
 
+@pytest.mark.slow
 def test_rehearsal_error_against_truth(rehearsal):
     """Default (realistic) conditions: the X error against truth is below 0.3 mm and 0.2 deg."""
     out, _ = rehearsal
@@ -71,6 +73,7 @@ def _dataset(run_dir):
         np.array([np.concatenate([a.tcp_pose, a.image_mm]) for a in RunDirectory.open(run_dir).acquisitions()])
 
 
+@pytest.mark.slow
 def test_kill_and_resume_gives_the_same_dataset(tmp_path):
     cfg = tmp_path / "small.toml"
     cfg.write_text(SMALL)
@@ -119,6 +122,7 @@ def test_bad_config_exits_2_without_motion(tmp_path, text, message):
     assert not out.exists()  # refused before the run directory, and before any motion
 
 
+@pytest.mark.slow
 def test_geometric_rehearsal(tmp_path):
     code, stdout, stderr = mapcal("rehearse", "--geometric", "--out", str(tmp_path / "geo"))
     assert code == 0, stderr
@@ -170,6 +174,7 @@ def test_physical_arm_without_a_controller_exits_2(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow
 def test_protective_stop_mid_run_keeps_the_data_and_resumes(tmp_path):
     """A protective stop raised by the simulated arm in the middle of the acquisitions ends the run cleanly
     (status 'stopped', everything recorded kept); a resume then completes it with nothing lost or repeated."""
@@ -238,6 +243,7 @@ def dashboard(command: str) -> str:
         return f.readline().strip()
 
 
+@pytest.mark.slow
 def test_protocol_through_ur_rtde_and_the_virtual_controller(tmp_path):
     """The physical-arm code path end to end: `mapcal ursim --daq-dir` (the MuJoCo arm behind RTDE, dashboard
     and script ports, plus a DAQ that writes one frame per settled motion) driven by the unmodified ur_rtde
@@ -250,6 +256,7 @@ def test_protocol_through_ur_rtde_and_the_virtual_controller(tmp_path):
     assert len(RunDirectory.open(tmp_path / "run").completed()) == 40
 
 
+@pytest.mark.slow
 def test_protective_stop_and_dropped_connection_through_ur_rtde_then_resume(tmp_path):
     """Posing as e-Series 5.11: a protective stop halfway through motion 90 (an acquisition move; the midplane
     searches take about 70) and a dropped connection in motion 100 each end `mapcal run` with exit status 2

@@ -53,6 +53,7 @@ def small_run(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_run_rrd_holds_the_rig_channel_data_and_calibration(small_run):
     rows, (recordings, blueprints) = read_rrd(small_run / "run.rrd")
     assert len(recordings) == 1 and len(blueprints) == 1  # the default layout travels with the file
@@ -98,6 +99,7 @@ def test_run_rrd_holds_the_rig_channel_data_and_calibration(small_run):
                           capture_output=True, timeout=120).returncode == 0
 
 
+@pytest.mark.slow
 def test_channel_images_are_decimated_uint8(small_run):
     from rerun.chunk import RrdReader
 
@@ -111,6 +113,7 @@ def test_channel_images_are_decimated_uint8(small_run):
     assert len(blob) == fmt["width"] * fmt["height"]  # one byte per pixel
 
 
+@pytest.mark.slow
 def test_link_poses_are_the_mujoco_bodies(small_run):
     """The logged wrist-3 pose at an acquisition, and the probe head's windows placed by it, are the MuJoCo
     bodies' and geoms': at the reported joints up to the unmeasured repeatability offset of the physical
@@ -140,6 +143,7 @@ def test_link_poses_are_the_mujoco_bodies(small_run):
     assert min(np.linalg.norm(placed - windows[1], axis=1)) < 0.3e-3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dh_error", [0.0, 0.002])
 def test_motion_frames_are_the_mujoco_kinematics(dh_error):
     """The motion between acquisitions comes from the physical arm's DH chain: the same link and flange poses
@@ -171,6 +175,7 @@ def test_motion_frames_are_the_mujoco_kinematics(dh_error):
         np.testing.assert_allclose(R[-1], flange.xmat.reshape(3, 3), atol=1e-12)  # zero TCP offset
 
 
+@pytest.mark.slow
 def test_full_rehearsal_recording_is_complete_and_under_200_mb(tmp_path):
     out = tmp_path / "full"
     code, stdout, stderr = mapcal("rehearse", "--out", str(out), "--quiet")
@@ -187,6 +192,7 @@ def test_full_rehearsal_recording_is_complete_and_under_200_mb(tmp_path):
     assert 0 < timing["logging"] < timing["total"]
 
 
+@pytest.mark.slow
 def test_resume_writes_a_new_segment_and_keeps_the_first(tmp_path):
     cfg = tmp_path / "small.toml"
     cfg.write_text(SMALL)
@@ -223,6 +229,7 @@ def test_resume_writes_a_new_segment_and_keeps_the_first(tmp_path):
     assert code == 0 and stdout.split()[-2:] == [str(run_dir / "run.rrd"), str(run_dir / "run-resume-1.rrd")]
 
 
+@pytest.mark.slow
 def test_real_arm_links_from_joint_angles_and_no_truth(tmp_path):
     """The physical arm has no MuJoCo state: links from DH kinematics of the reported joints; robot_time is
     the wall clock; nothing of the simulation's truth is logged."""
@@ -297,6 +304,7 @@ def _one_error_line(stderr: str) -> str:
     return lines[0]
 
 
+@pytest.mark.slow
 def test_view_bad_input_exits_2(tmp_path, small_run):
     code, _, stderr = mapcal("view", str(tmp_path / "nowhere"))
     assert code == 2 and "does not exist" in _one_error_line(stderr)
@@ -327,6 +335,7 @@ def test_spawn_without_a_display_and_bad_recording_config_exit_2_before_anything
     assert code == 2 and "not a viewer address" in _one_error_line(stderr)
 
 
+@pytest.mark.slow
 def test_connect_streams_the_run_live(tmp_path):
     """--connect: a live receiver (the rerun binary saving what it is sent, bound to 127.0.0.1) gets the run as
     it happens, the same rows as run.rrd; with nobody listening the run is refused before anything moves."""
@@ -369,6 +378,7 @@ def test_connect_streams_the_run_live(tmp_path):
     assert streamed["results/summary"]["static"] == 1
 
 
+@pytest.mark.slow
 def test_no_recording_writes_no_rrd(tmp_path):
     cfg = tmp_path / "small.toml"
     cfg.write_text(SMALL)

@@ -17,6 +17,8 @@ from scipy.spatial.transform import Rotation
 
 from mapcal.report import matrix_sd, table1_rows
 
+pytestmark = pytest.mark.slow  # end-to-end: real processes, servers and runs
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 

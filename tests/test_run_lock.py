@@ -18,6 +18,8 @@ import pytest
 
 from mapcal.dataset import RunDirectory
 
+pytestmark = pytest.mark.slow  # end-to-end: real processes, servers and runs
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl"}
 

@@ -30,6 +30,7 @@ def _csv(rows) -> str:
     return csv_text(by_key)
 
 
+@pytest.mark.slow
 def test_same_rows_whatever_the_executor():
     distributed = pytest.importorskip("distributed")
     specs = build_specs(tiny_config(), seed=3)
@@ -103,6 +104,7 @@ def test_study_config_is_validated():
         config_from_dict({"study": {"fig8_points": [6]}})
 
 
+@pytest.mark.slow
 def test_quick_run_writes_every_output_and_resumes(tmp_path, capsys):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text("[study]\n" + "\n".join(f"{k} = {v!r}".replace("'", '"') for k, v in TINY.items()) + "\n")

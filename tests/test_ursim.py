@@ -24,6 +24,8 @@ from envs.ursim.client_worker import ClientError  # noqa: E402
 from envs.ursim.server import DEFAULT_PORTS  # noqa: E402
 from mapcal.config import Config, SimulationConfig  # noqa: E402
 
+pytestmark = pytest.mark.slow  # end-to-end: real processes, servers and runs
+
 HOST = "127.0.0.1"
 EXACT = SimulationConfig(robot_repeatability_mm=0.0, encoder_noise_rad=0.0, dh_error_m=0.0, dh_error_rad=0.0)
 VERSIONS = {"cb3": "3.15.7", "eseries": "5.11.8"}
