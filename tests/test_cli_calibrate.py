@@ -13,6 +13,8 @@ from mapcal.config import NoiseModel
 
 from conftest import run_cli
 
+pytestmark = pytest.mark.slow  # every test runs the command line in a subprocess
+
 
 @pytest.fixture(scope="module")
 def dataset():

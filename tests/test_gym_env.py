@@ -19,6 +19,7 @@ def env():
     e.close()
 
 
+@pytest.mark.slow
 def test_check_env_passes(env):
     check_env(env.unwrapped, skip_render_check=False)
 

@@ -159,6 +159,7 @@ def test_fan_out_calls_every_sink_and_closes_them_all():
     assert calls[-2:] == [("rerun", "close"), ("igtl", "close")]
 
 
+@pytest.mark.slow
 def test_cli_refuses_bad_igtl_options_before_anything_moves(tmp_path):
     out = tmp_path / "run"
     for args, message in ((["--igtl", "99999"], "--igtl takes a TCP port"),

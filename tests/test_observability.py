@@ -75,6 +75,7 @@ def test_ml_on_the_default_rehearsal_is_unchanged_and_not_refused(rehearsal):
     assert rot_deg <= 3 * worst.rotation_deg and t_mm <= 3 * worst.translation_mm
 
 
+@pytest.mark.slow
 def test_no_estimator_returns_a_silent_large_error(rehearsal):
     """On the rehearsal every estimator either refuses or returns X within 4 of its predicted SDs of the truth."""
     obs, truth = rehearsal
@@ -93,6 +94,7 @@ def test_no_estimator_returns_a_silent_large_error(rehearsal):
     assert outcomes["ml"] == "ok" and outcomes["bxp"] != "ok"
 
 
+@pytest.mark.slow
 def test_evaluation_shows_a_refusal_as_no_result(rehearsal):
     obs, truth = rehearsal
     config = config_from_dict({})
@@ -112,6 +114,7 @@ def test_evaluation_shows_a_refusal_as_no_result(rehearsal):
     ("bxp[0]", "bxp[0]", "virtual point 0 barely moves in the image across pose groups"),
     ("paper", "paper", "from the joint fit of the rows it uses"),
 ])
+@pytest.mark.slow
 def test_cli_refusal_is_exit_2_and_one_line(method, name, hint):
     code, out, err = run_cli("calibrate", "--observations", str(REHEARSAL_CSV), "--method", method)
     assert code == 2 and out == ""
@@ -119,6 +122,7 @@ def test_cli_refusal_is_exit_2_and_one_line(method, name, hint):
     assert ("is not determined" in err or "are not determined" in err) and hint in err
 
 
+@pytest.mark.slow
 def test_cli_gate_is_configurable(tmp_path):
     cfg = tmp_path / "loose.toml"
     cfg.write_text("[calibration]\nmax_sd_rotation_deg = 30.0\nmax_sd_translation_mm = 10.0\n")

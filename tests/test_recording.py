@@ -320,6 +320,7 @@ def test_view_bad_input_exits_2(tmp_path, small_run):
     assert cmd[3:] == [str(small_run / "run.rrd")]
 
 
+@pytest.mark.slow
 def test_spawn_without_a_display_and_bad_recording_config_exit_2_before_anything_moves(tmp_path):
     headless = {k: v for k, v in ENV.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     out = tmp_path / "run"

@@ -67,6 +67,7 @@ def test_zero_error_gives_zero_error_and_error_grows_with_noise():
         assert _mean(high, method, "precision_mm") > 2 * _mean(low, method, "precision_mm")
 
 
+@pytest.mark.slow
 def test_ml_not_worse_than_the_paper_on_the_same_data():
     cfg = tiny_config().study.model_dump(mode="json")
     specs = [{"study": "fig8", "seed": 1, "cell_id": 0, "repeat": r, "n_points": 8, "scale": 2.0, "seg_mm": 1.0,
@@ -245,6 +246,7 @@ def _synthetic_trials(tmp_path):
     return path
 
 
+@pytest.mark.slow
 def test_summary_claims_are_regenerated_from_trials_csv(tmp_path):
     from mapcal.study.report import write_outputs
 
