@@ -6,9 +6,6 @@ tests/data/rehearsal_seed0_*: the default rehearsal (`mapcal rehearse --seed 0`,
 commit 20fba1d: its observations.csv (rewritten with the midplane column), its truth, and its ml calibration."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,7 +21,7 @@ from mapcal.config import CalibrationConfig, NoiseModel, config_from_dict, load_
 from mapcal.errors import InputError, Unobservable
 from mapcal.evaluation import evaluate, holdout_split
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT, run_cli
 DATA = ROOT / "tests" / "data"
 REHEARSAL_CSV = DATA / "rehearsal_seed0_observations.csv"
 CFG = load_config(ROOT / "configs" / "sim.toml").calibration
@@ -78,6 +75,7 @@ def test_ml_on_the_default_rehearsal_is_unchanged_and_not_refused(rehearsal):
     assert rot_deg <= 3 * worst.rotation_deg and t_mm <= 3 * worst.translation_mm
 
 
+@pytest.mark.slow
 def test_no_estimator_returns_a_silent_large_error(rehearsal):
     """On the rehearsal every estimator either refuses or returns X within 4 of its predicted SDs of the truth."""
     obs, truth = rehearsal
@@ -96,6 +94,7 @@ def test_no_estimator_returns_a_silent_large_error(rehearsal):
     assert outcomes["ml"] == "ok" and outcomes["bxp"] != "ok"
 
 
+@pytest.mark.slow
 def test_evaluation_shows_a_refusal_as_no_result(rehearsal):
     obs, truth = rehearsal
     config = config_from_dict({})
@@ -110,17 +109,12 @@ def test_evaluation_shows_a_refusal_as_no_result(rehearsal):
 
 
 # ----------------------------------------------------------------------------------------------- the CLI
-def run_cli(*args):
-    proc = subprocess.run([sys.executable, "-m", "mapcal.cli", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=300)
-    return proc.returncode, proc.stdout, proc.stderr
-
-
 @pytest.mark.parametrize("method, name, hint", [
     ("bxp", "bxp[2]", "virtual point 2 barely moves in the image across pose groups"),
     ("bxp[0]", "bxp[0]", "virtual point 0 barely moves in the image across pose groups"),
     ("paper", "paper", "from the joint fit of the rows it uses"),
 ])
+@pytest.mark.slow
 def test_cli_refusal_is_exit_2_and_one_line(method, name, hint):
     code, out, err = run_cli("calibrate", "--observations", str(REHEARSAL_CSV), "--method", method)
     assert code == 2 and out == ""
@@ -128,6 +122,7 @@ def test_cli_refusal_is_exit_2_and_one_line(method, name, hint):
     assert ("is not determined" in err or "are not determined" in err) and hint in err
 
 
+@pytest.mark.slow
 def test_cli_gate_is_configurable(tmp_path):
     cfg = tmp_path / "loose.toml"
     cfg.write_text("[calibration]\nmax_sd_rotation_deg = 30.0\nmax_sd_translation_mm = 10.0\n")

@@ -30,6 +30,7 @@ def _csv(rows) -> str:
     return csv_text(by_key)
 
 
+@pytest.mark.slow
 def test_same_rows_whatever_the_executor():
     distributed = pytest.importorskip("distributed")
     specs = build_specs(tiny_config(), seed=3)
@@ -66,6 +67,7 @@ def test_zero_error_gives_zero_error_and_error_grows_with_noise():
         assert _mean(high, method, "precision_mm") > 2 * _mean(low, method, "precision_mm")
 
 
+@pytest.mark.slow
 def test_ml_not_worse_than_the_paper_on_the_same_data():
     cfg = tiny_config().study.model_dump(mode="json")
     specs = [{"study": "fig8", "seed": 1, "cell_id": 0, "repeat": r, "n_points": 8, "scale": 2.0, "seg_mm": 1.0,
@@ -103,6 +105,7 @@ def test_study_config_is_validated():
         config_from_dict({"study": {"fig8_points": [6]}})
 
 
+@pytest.mark.slow
 def test_quick_run_writes_every_output_and_resumes(tmp_path, capsys):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text("[study]\n" + "\n".join(f"{k} = {v!r}".replace("'", '"') for k, v in TINY.items()) + "\n")
@@ -245,6 +248,7 @@ def _synthetic_trials(tmp_path):
     return path
 
 
+@pytest.mark.slow
 def test_summary_claims_are_regenerated_from_trials_csv(tmp_path):
     from mapcal.study.report import write_outputs
 
