@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import j1, modfresnelp, ndtri
 
-from mapcal.channel_data import ChannelData
+from mapcal.acoustics.channel_data import ChannelData
 from mapcal.config import Config
 from mapcal.medium import attenuation, speed_of_sound
 from mapcal.probe import ArrayGeometry, arrays

@@ -6,7 +6,7 @@ Frames and units: the MuJoCo world is the controller's Base frame (metres, radia
 
 Two kinematic models, which is how an arm's own calibration error is simulated:
 
-- the controller's NOMINAL model (``scene.model``, never modified; equal to ``envs.kinematics.fk_dh`` with the
+- the controller's NOMINAL model (``scene.model``, never modified; equal to ``mapcal.kinematics.fk_dh`` with the
   published DH table): inverse kinematics, moveL path planning and the reported TCP pose use only this;
 - the PHYSICAL model: a copy of ``scene.model`` whose fixed link transforms carry a seeded DH perturbation
   (SD ``dh_error_m`` on a and d, ``dh_error_rad`` on the joint zero offsets θ and on α). MuJoCo simulates this
@@ -39,11 +39,11 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from envs.kinematics import DH, dh_link_transforms, dh_table, fk_dh
+from mapcal.kinematics import DH, dh_link_transforms, dh_table, fk_dh
 from envs.scene import Scene, collisions
 from mapcal.calibration.geometry import pose_to_transform, transform_to_pose
 from mapcal.config import Config
-from mapcal.errors import InputError
+from mapcal.errors import InputError, MapcalError
 
 # ur_rtde's argument checks (rtde_control_interface.cpp); the joint limits are read from the model if present
 JOINT_SPEED_LIMIT = math.pi  # rad/s (180°/s)
@@ -67,7 +67,7 @@ class MotionLimitError(InputError):
     """A motion refused before it starts: speed/acceleration out of range, or joints that would exceed 180°/s."""
 
 
-class ProtectiveStop(RuntimeError):
+class ProtectiveStop(MapcalError, RuntimeError):
     """The arm touched something during a motion and stopped, as the real arm's protective stop would.
 
     ``pairs``: geom-name pairs in contact; ``sim_time_s``: when; ``q``: encoder joints where it stopped (rad).

@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from mapcal.calibration.geometry import pose_to_transform, transform_to_pose
 from mapcal.config import Config
-from mapcal.segmentation import segment
+from mapcal.acoustics.segmentation import segment
 
 from .arm import ProtectiveStop, SimulatedArm
 from .receiver import SimulatedReceiver

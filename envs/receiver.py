@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapcal.channel_data import ChannelData
+from mapcal.acoustics.channel_data import ChannelData
 from mapcal.config import Config
 from mapcal.medium import speed_of_sound
 
@@ -18,7 +18,7 @@ from .arm import SimulatedArm
 
 
 class SimulatedReceiver:
-    """Implements ``mapcal.backends.Receiver`` for a ``SimulatedArm``."""
+    """Implements ``mapcal.protocol.backends.Receiver`` for a ``SimulatedArm``."""
 
     def __init__(self, arm: SimulatedArm, config: Config, rng: np.random.Generator, *, true_temperature_c: float | None = None):
         """``true_temperature_c``: the simulated water's real temperature; the channel data still reports the

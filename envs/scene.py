@@ -25,6 +25,7 @@ from dm_control import mjcf  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from mapcal.config import Config, ProbeConfig, RigConfig, SimulationConfig  # noqa: E402
+from mapcal.probe import cad_image_to_tcp_mm  # noqa: E402,F401 (the one nominal X)
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets" / "ur5"
 ROBOT_FILES = {"ur5": ASSETS / "ur5.xml", "ur5e": ASSETS / "ur5e.xml"}
@@ -53,11 +54,6 @@ def _mm_to_m(T_mm: np.ndarray) -> np.ndarray:
     T = np.array(T_mm, float)
     T[:3, 3] *= 1e-3
     return T
-
-
-def cad_image_to_tcp_mm(rig: RigConfig) -> np.ndarray:
-    """The nominal (CAD) image pose in the TCP frame, 4x4, mm."""
-    return pose_to_matrix(rig.cad_image_to_tcp_mm, rig.cad_image_to_tcp_rotvec)
 
 
 def tcp_in_flange(rig: RigConfig) -> np.ndarray:
@@ -373,3 +369,25 @@ def render(scene: Scene, data: mujoco.MjData, width: int = 640, height: int = 48
         scene._renderers[key] = renderer
     renderer.update_scene(data, camera="rig" if camera is None else camera)
     return renderer.render().copy()
+
+
+def rig_frames(run, config, width: int = 640, height: int = 480) -> list[tuple[str, bytes]]:
+    """Simulation only: PNGs of the MuJoCo rig (the probe mounted with the run's true mount error) at the
+    joints of the first midplane row, from the whole-rig and the tank cameras."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mid = run.read_json("midplane.json")
+    q = np.asarray(mid["rows"][0]["q"], float)
+    scene = build_scene(config, np.asarray(run.truth["mount_error"], float))
+    data = scene.make_data(q)
+    out = []
+    for camera in ("rig", "tank"):
+        buf = io.BytesIO()
+        plt.imsave(buf, render(scene, data, width, height, camera=camera), format="png")
+        out.append((camera, buf.getvalue()))
+    return out

@@ -8,6 +8,7 @@ validation problem into a one-line :class:`mapcal.errors.InputError` that names 
 from __future__ import annotations
 
 import math
+import re
 import sys
 import typing
 from pathlib import Path
@@ -167,10 +168,28 @@ class AcquisitionConfig(Section):
                              "False: numpy's exact normal sampler")
 
 
+VIEWER_PORT = 9876  # the rerun viewer's gRPC port (its own default)
+DEFAULT_VIEWER = f"127.0.0.1:{VIEWER_PORT}"
+_HOST = r"(?P<host>[^/:\s]+|\[[0-9a-fA-F:]+\])"
+
+
+def grpc_url(address: str) -> str:
+    """A viewer's gRPC URL from ``HOST:PORT``, ``PORT`` (on 127.0.0.1) or a ``rerun[+http|+https]://HOST:PORT/proxy``
+    URL; ValueError (one line) otherwise."""
+    text = str(address).strip()
+    m = (re.fullmatch(rf"rerun(?:\+https?)?://{_HOST}:(?P<port>\d{{1,5}})/proxy", text)
+         or re.fullmatch(rf"(?:{_HOST}:)?(?P<port>\d{{1,5}})", text))
+    if m is None or not 0 < int(m["port"]) < 65536:
+        raise ValueError(f"{address!r} is not a viewer address; give HOST:PORT (e.g. {DEFAULT_VIEWER}) or "
+                         "rerun+http://HOST:PORT/proxy")
+    return text if text.startswith("rerun") else f"rerun+http://{m['host'] or '127.0.0.1'}:{m['port']}/proxy"
+
+
+
 # ----------------------------------------------------------------------------------- protocol, simulation
 class ProtocolConfig(Section):
     """The pose plan: ``steps**3`` orientations (rotations about x, y, z of the reference frame in ``step_deg``
-    steps) and at each a virtual phantom of ``n_points`` pure Base-frame robot translations (see mapcal.plan)."""
+    steps) and at each a virtual phantom of ``n_points`` pure Base-frame robot translations (see mapcal.protocol.plan)."""
 
     step_deg: float = Field(5.0, gt=0, le=30)
     steps: int = Field(5, ge=2, le=11)
@@ -312,7 +331,7 @@ class MidplaneConfig(Section):
 
 
 class SegmentationConfig(Section):
-    """Settings of :func:`mapcal.segmentation.segment` (TOML section ``[segmentation]``)."""
+    """Settings of :func:`mapcal.acoustics.segmentation.segment` (TOML section ``[segmentation]``)."""
 
     # template and sub-sample delay
     subsample: Literal["phase", "envelope"] = Field(
@@ -358,7 +377,7 @@ class SegmentationConfig(Section):
 
 
 class RecordingConfig(Section):
-    """The run's rerun recording (``run.rrd`` in the run directory, mapcal.recording) and live viewers."""
+    """The run's rerun recording (``run.rrd`` in the run directory, mapcal.outputs.recording) and live viewers."""
 
     enabled: bool = Field(True, description="write the rerun recording run.rrd (false: no rerun logging at all)")
     channel_data: bool = Field(True, description="log both arrays' channel data (envelope image) per acquisition")
@@ -370,21 +389,19 @@ class RecordingConfig(Section):
                              "arm's motion between acquisitions (0: the settled poses only)")
     spawn: bool = Field(False, description="also start a rerun viewer on 127.0.0.1 and stream to it live")
     connect: str | None = Field(None, description="also stream live to a rerun viewer at this address: HOST:PORT "
-                                "or rerun+http://HOST:PORT/proxy (the viewer's default is 127.0.0.1:9876)")
+                                "or rerun+http://HOST:PORT/proxy (the viewer's default is " + DEFAULT_VIEWER + ")")
 
     @field_validator("connect")
     @classmethod
     def _address(cls, value):
         if value is not None:
-            from mapcal.recording import grpc_url  # one parser for the CLI and the config
-
             grpc_url(value)
         return value
 
 
 # ------------------------------------------------------------------------------ PLUS / Slicer / OpenIGTLink
 class SequenceConfig(Section):
-    """The run's PLUS sequence file ``run.mha`` (mapcal.sequence): one frame per acquisition, the linear array's
+    """The run's PLUS sequence file ``run.mha`` (mapcal.outputs.sequence): one frame per acquisition, the linear array's
     channel data as a thumbnail (element x range, uint8), ProbeToReference and, once calibrated, ImageToProbe."""
 
     enabled: bool = Field(True, description="write run.mha at the end of every run (on request: mapcal export "
@@ -400,7 +417,7 @@ class SequenceConfig(Section):
 
 
 class IgtlConfig(Section):
-    """The live OpenIGTLink stream of a run (mapcal.igtl): 3D Slicer's OpenIGTLinkIF connects as a client."""
+    """The live OpenIGTLink stream of a run (mapcal.outputs.igtl): 3D Slicer's OpenIGTLinkIF connects as a client."""
 
     enabled: bool = Field(False, description="serve the stream during mapcal run / rehearse (or: --igtl [PORT])")
     port: int = Field(18944, ge=1, le=65535, description="TCP port to listen on (OpenIGTLink's default: 18944)")

@@ -1,11 +1,25 @@
-"""Errors that the command line reports as ``error: ...`` with exit status 2."""
+"""The one error root of mapcal. Every error a user can cause is a :class:`MapcalError`; the command line
+reports it as one line, ``error: ...``, with exit status 2 and no traceback.
+
+- :class:`InputError` (also a ValueError): bad input (config, table, data file, pose set, command-line option);
+  :class:`Unobservable` under it: the data do not determine X to the configured limit;
+- :class:`RigStopped` (also a RuntimeError): the arm or the receiver stopped the run.
+"""
 
 import re
 
 
-class InputError(ValueError):
+class MapcalError(Exception):
+    """The root: an error whose one-line message tells the user what happened and what to do."""
+
+
+class InputError(MapcalError, ValueError):
     """Bad input from the user (config, table, data file, pose set). The message is one line that says
     what is wrong and how to fix it."""
+
+
+class RigStopped(MapcalError, RuntimeError):
+    """The arm or the receiver stopped the run (protective stop, emergency stop, lost connection, no data)."""
 
 
 _NUMPY_REPR = re.compile(r"np\.(?:float|int|uint|bool_|complex)\w*\((?P<value>[^()]*)\)")

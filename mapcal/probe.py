@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mapcal.config import ConvexArrayConfig, LinearArrayConfig, ProbeConfig
+from mapcal.config import Config, ConvexArrayConfig, LinearArrayConfig, ProbeConfig, RigConfig
 
 
 @dataclass(frozen=True)
@@ -74,3 +74,13 @@ def element_positions(probe: ProbeConfig) -> tuple[np.ndarray, np.ndarray, np.nd
     """(linear_elements_mm (n,3), linear_normals (n,3), convex_elements_mm (m,3), convex_normals (m,3))."""
     lin, cvx = arrays(probe)
     return lin.positions_mm, lin.normals, cvx.positions_mm, cvx.normals
+
+
+def cad_image_to_tcp_mm(rig: RigConfig | Config) -> np.ndarray:
+    """The nominal (CAD) X, image -> TCP, (4, 4) mm, from ``[rig]`` (a RigConfig or a whole Config): the only X
+    the pipeline knows before calibrating; the simulated mount error is applied on top of it."""
+    rig = getattr(rig, "rig", rig)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(np.asarray(rig.cad_image_to_tcp_rotvec, float)).as_matrix()
+    T[:3, 3] = rig.cad_image_to_tcp_mm
+    return T

@@ -28,8 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from envs.acoustics import amplitude_model, synthesize  # noqa: E402
 from mapcal.config import config_from_dict  # noqa: E402
 from mapcal.fileio import atomic_write_json  # noqa: E402
-from mapcal.midplane import elevation_from_amplitude, midplane_search  # noqa: E402
-from mapcal.segmentation import localisation_crlb, segment  # noqa: E402
+from mapcal.acoustics.midplane import elevation_from_amplitude, midplane_search  # noqa: E402
+from mapcal.acoustics.segmentation import localisation_crlb, segment  # noqa: E402
 
 FACING_PROBE = np.array([0.0, -1.0, 0.0])
 FOV = np.array([  # depth 10-60 mm, lateral ±15 mm, elevation 0 to ±3 mm

@@ -24,9 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mapcal.config import Config  # noqa: E402
-from mapcal.export import pixel_to_image_mm, thumbnail_geometry  # noqa: E402
+from mapcal.outputs.export import pixel_to_image_mm, thumbnail_geometry  # noqa: E402
 from mapcal.fileio import atomic_write_json  # noqa: E402
-from mapcal.igtl import IgtlStreamer  # noqa: E402
+from mapcal.outputs.igtl import IgtlStreamer  # noqa: E402
 
 
 class Counter(dict):

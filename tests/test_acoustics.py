@@ -17,7 +17,7 @@ from envs.acoustics import (
     reference_pulse,
     synthesize,
 )
-from mapcal.channel_data import ChannelData
+from mapcal.acoustics.channel_data import ChannelData
 from mapcal.config import Config, MediumConfig, config_from_dict
 from mapcal.errors import InputError
 from mapcal.medium import speed_of_sound, water_speed_of_sound

@@ -15,7 +15,7 @@ from envs.arm import (  # noqa: E402
     UnreachableError,
     trapezoid,
 )
-from envs.kinematics import fk_dh  # noqa: E402
+from mapcal.kinematics import fk_dh  # noqa: E402
 from envs.scene import build_scene  # noqa: E402
 from mapcal.calibration.geometry import pose_to_transform, rotation_angle_deg, transform_to_pose  # noqa: E402
 from mapcal.calibration.synthetic import grid_rotations  # noqa: E402

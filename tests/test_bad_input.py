@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from mapcal.config import Config
-from mapcal.dataset import Acquisition, RunDirectory
+from mapcal.protocol.dataset import Acquisition, RunDirectory
 from mapcal.fileio import atomic_save_npz, load_npz
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -389,7 +389,7 @@ def test_bad_input_exits_2_with_one_line_and_changes_nothing(results, case):
 def test_channel_data_reads_only_the_documented_keys(tmp_path):
     """An extra member is never inflated or parsed: here it is not even an array, and loading still works;
     a documented member whose header declares more than the limit is refused before its data is read."""
-    from mapcal.channel_data import ChannelData
+    from mapcal.acoustics.channel_data import ChannelData
 
     path = write_npz(tmp_path / "cd.npz")
     with zipfile.ZipFile(path, "a") as z:

@@ -1,4 +1,4 @@
-"""The run directory (mapcal.dataset): round trips, refusals, damaged files, and resuming after a SIGKILL."""
+"""The run directory (mapcal.protocol.dataset): round trips, refusals, damaged files, and resuming after a SIGKILL."""
 
 import json
 import os
@@ -14,7 +14,7 @@ import pytest
 
 from mapcal import __version__
 from mapcal.calibration.observations import read_observations_csv
-from mapcal.dataset import RUN_FORMAT, Acquisition, RunDirectory
+from mapcal.protocol.dataset import RUN_FORMAT, Acquisition, RunDirectory
 from mapcal.errors import InputError
 
 CONFIG_TOML = '# my rig\n[protocol]\nn_points = 5  # five virtual points\n'
@@ -378,7 +378,7 @@ WRITER = """
 import sys
 sys.path.insert(0, {tests!r})
 from test_dataset import make_acquisition
-from mapcal.dataset import RunDirectory
+from mapcal.protocol.dataset import RunDirectory
 rd = RunDirectory.open({run!r})
 for i in rd.missing():
     rd.record(make_acquisition(int(i), rf_shape=(64, 1024)))

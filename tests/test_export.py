@@ -11,10 +11,10 @@ from scipy.spatial.transform import Rotation
 
 from mapcal.cli import main
 from mapcal.config import Config
-from mapcal.dataset import Acquisition, RunDirectory
-from mapcal.export import (LPS_FROM_RAS, ImageGeometry, itk_file_matrix, pixel_to_image_mm, plus_image_to_probe_mm,
+from mapcal.protocol.dataset import Acquisition, RunDirectory
+from mapcal.outputs.export import (LPS_FROM_RAS, ImageGeometry, itk_file_matrix, pixel_to_image_mm, plus_image_to_probe_mm,
                            thumbnail_geometry)
-from mapcal.sequence import replay_times, thumbnail
+from mapcal.outputs.sequence import replay_times, thumbnail
 
 RNG = np.random.default_rng(9)
 

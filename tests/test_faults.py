@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mapcal.dataset import RunDirectory
+from mapcal.protocol.dataset import RunDirectory
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
@@ -92,7 +92,7 @@ def wait_until(pred, timeout_s, proc=None) -> bool:
 
 
 def has_child(proc: subprocess.Popen) -> bool:
-    """Whether ``proc`` has started a process (`mapcal run`: its ur_rtde client, mapcal.rtde_worker)."""
+    """Whether ``proc`` has started a process (`mapcal run`: its ur_rtde client, mapcal.protocol.rtde_worker)."""
     try:
         return bool(Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split())
     except OSError:

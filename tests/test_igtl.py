@@ -19,8 +19,8 @@ from scipy.spatial.transform import Rotation
 from mapcal.calibration.geometry import pose_to_transform
 from mapcal.config import Config, config_from_dict
 from mapcal.errors import InputError
-from mapcal.export import pixel_to_image_mm, thumbnail_geometry
-from mapcal.igtl import IgtlStreamer, NullStreamer, open_streamer
+from mapcal.outputs.export import pixel_to_image_mm, thumbnail_geometry
+from mapcal.outputs.igtl import IgtlStreamer, NullStreamer, open_streamer
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
@@ -140,7 +140,7 @@ def test_options_and_a_busy_port():
 
 
 def test_fan_out_calls_every_sink_and_closes_them_all():
-    from mapcal.fanout import FanOut
+    from mapcal.outputs.fanout import FanOut
 
     calls = []
 
@@ -197,7 +197,7 @@ def test_rehearsal_streams_live_and_writes_a_replayable_sequence(tmp_path):
         wait_until(lambda: len(got.of("ImageToReference")) >= n_midplane + 41, 5)
     finally:
         receiver.stop()
-    from mapcal.dataset import RunDirectory
+    from mapcal.protocol.dataset import RunDirectory
 
     rd = RunDirectory.open(out)
     acqs = rd.acquisitions(rf=False)

@@ -22,7 +22,7 @@ from mapcal.calibration.observations import (Observations, observations_to_csv_t
 from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm, random_image_to_tcp, simulate
 from mapcal.config import CalibrationConfig, NoiseModel, config_from_dict, load_config
 from mapcal.errors import InputError, Unobservable
-from mapcal.evaluation import evaluate, holdout_split
+from mapcal.protocol.evaluation import evaluate, holdout_split
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data"
@@ -104,7 +104,7 @@ def test_evaluation_shows_a_refusal_as_no_result(rehearsal):
     assert bxp["refused"] and "barely moves" in bxp["error"] and "rotation_error_deg" not in bxp
     assert "error" not in summary["methods"]["ml"] and summary["holdout"]["methods"]["ml"]["accuracy_mm"] < 0.5
 
-    from mapcal.report import outcome
+    from mapcal.outputs.report import outcome
 
     assert outcome(bxp) == f"no result: {bxp['error']}"
 

@@ -16,7 +16,7 @@ from mapcal.calibration.geometry import apply, pose_to_transform, rotation_angle
 from mapcal.calibration.synthetic import grid_rotations  # noqa: E402
 from mapcal.config import Config, ProtocolConfig, config_from_dict  # noqa: E402
 from mapcal.errors import InputError  # noqa: E402
-from mapcal.plan import (  # noqa: E402
+from mapcal.protocol.plan import (  # noqa: E402
     MOVEL_ANGULAR_PER_LINEAR,
     Plan,
     _two_opt,

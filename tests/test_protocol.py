@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from mapcal.calibration.observations import read_observations_csv
-from mapcal.dataset import RunDirectory
+from mapcal.protocol.dataset import RunDirectory
 from mapcal.errors import InputError
-from mapcal.hardware import NpzDirectoryReceiver, RigStopped, check_workspace
+from mapcal.protocol.hardware import NpzDirectoryReceiver, RigStopped, check_workspace
 from mapcal.config import BackendConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -182,9 +182,10 @@ def test_physical_arm_without_a_controller_exits_2(tmp_path):
 def test_protective_stop_mid_run_keeps_the_data_and_resumes(tmp_path):
     """A protective stop raised by the simulated arm in the middle of the acquisitions ends the run cleanly
     (status 'stopped', everything recorded kept); a resume then completes it with nothing lost or repeated."""
-    from mapcal.commands import _preflight
+    from mapcal.cli.run import _preflight
     from mapcal.config import config_from_dict
-    from mapcal.protocol import execute, make_rig
+    from mapcal.cli.rig import make_rig
+    from mapcal.protocol.loop import execute
     from envs.arm import ProtectiveStop
 
     config = config_from_dict({"protocol": {"steps": 2}})

@@ -1,4 +1,4 @@
-"""The rerun recording (mapcal.recording): run.rrd read back (entities, rows per timeline), the full rehearsal's
+"""The rerun recording (mapcal.outputs.recording): run.rrd read back (entities, rows per timeline), the full rehearsal's
 size, resumed sessions, the real arm's DH links, channel-data images and arrivals, and `mapcal view`."""
 
 import json
@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from mapcal.config import Config
-from mapcal.dataset import RunDirectory
-from mapcal.recording import (ACQUISITION, MIDPLANE, ROBOT_TIME, DhLinks, Recorder, arrival_samples, envelope_image,
+from mapcal.protocol.dataset import RunDirectory
+from mapcal.outputs.recording import (ACQUISITION, MIDPLANE, ROBOT_TIME, DhLinks, Recorder, arrival_samples, envelope_image,
                               grpc_url, next_segment, segment_files)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -156,16 +156,15 @@ def test_motion_frames_are_the_mujoco_kinematics(dh_error):
     from scipy.spatial.transform import Rotation
 
     from envs.arm import SimulatedArm
+    from envs.links import sim_arm_links
     from envs.scene import build_scene
-    from mapcal.protocol import Rig
-    from mapcal.recording import robot_links
 
     base = Config()
     config = base.model_copy(update={"simulation": base.simulation.model_copy(
         update={"dh_error_m": dh_error, "dh_error_rad": dh_error})})
     scene = build_scene(config)
     arm = SimulatedArm(scene, config, np.random.default_rng(3))
-    links = robot_links(Rig(arm, None, "sim"), config)
+    links = sim_arm_links(arm)  # the simulated rig's own drawing, as the composition root hands it over
     q = np.array(config.rig.home_q) + np.random.default_rng(0).normal(scale=0.3, size=(5, 6))
     pos, quat = links.frames(q)
     data = mujoco.MjData(arm.model)
@@ -235,11 +234,11 @@ def test_real_arm_links_from_joint_angles_and_no_truth(tmp_path):
     """The physical arm has no MuJoCo state: links from DH kinematics of the reported joints; robot_time is
     the wall clock; nothing of the simulation's truth is logged."""
     from envs.acoustics import synthesize
-    from envs.kinematics import fk_dh
+    from mapcal.kinematics import fk_dh
     from rerun.chunk import RrdReader
 
-    from mapcal.dataset import Acquisition
-    from mapcal.segmentation import segment
+    from mapcal.protocol.dataset import Acquisition
+    from mapcal.acoustics.segmentation import segment
 
     config = Config()
     rec = Recorder(tmp_path / "run.rrd", config, DhLinks("ur5"), recording_id="3f0c8a52-6d4e-4a3c-9b7e-2d1f0a9c8b71",
@@ -272,7 +271,7 @@ def test_envelope_image_and_arrivals_land_on_the_signal():
     sits on that row's brightest column."""
     from envs.acoustics import synthesize
 
-    from mapcal.segmentation import segment
+    from mapcal.acoustics.segmentation import segment
 
     rf = np.array([[0, 32767, -32768, 3, 327, -3277, 0, 0, 1]], dtype=np.int16)
     img = envelope_image(rf, 4, 40.0)
@@ -340,7 +339,7 @@ def test_connect_streams_the_run_live(tmp_path):
     it happens, the same rows as run.rrd; with nobody listening the run is refused before anything moves."""
     import socket
 
-    from mapcal.recording import viewer_executable
+    from mapcal.outputs.recording import viewer_executable
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

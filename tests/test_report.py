@@ -1,4 +1,4 @@
-"""The run report (mapcal.report): report.html with X and its uncertainty, the Table-1 accuracy/precision
+"""The run report (mapcal.outputs.report): report.html with X and its uncertainty, the Table-1 accuracy/precision
 table, the figures and the rendered rig; `mapcal report RUN_DIR`; a run without truth (the physical arm)."""
 
 import base64
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mapcal.report import matrix_sd, table1_rows
+from mapcal.outputs.report import matrix_sd, table1_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}

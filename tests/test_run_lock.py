@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from mapcal.dataset import RunDirectory
+from mapcal.protocol.dataset import RunDirectory
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl"}

@@ -11,7 +11,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from envs.kinematics import fk_dh  # noqa: E402
+from mapcal.kinematics import fk_dh  # noqa: E402
 from envs.scene import ROBOT_FILES, build_scene, collisions, pose_to_matrix, render  # noqa: E402
 from mapcal.config import Config, RigConfig  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""Segmentation (mapcal.segmentation), the midplane search and the amplitude elevation (mapcal.midplane), the
+"""Segmentation (mapcal.acoustics.segmentation), the midplane search and the amplitude elevation (mapcal.acoustics.midplane), the
 `mapcal segment` command, against analytic truth from envs.acoustics.synthesize.
 
 SNR of an acquisition = the synthesis' definition (strongest linear channel's noise-free peak over the
@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 
 from envs.acoustics import amplitude_model, synthesize
-from mapcal.channel_data import ChannelData
+from mapcal.acoustics.channel_data import ChannelData
 from mapcal.cli import main
 from mapcal.config import config_from_dict
-from mapcal.midplane import elevation_from_amplitude, midplane_search
-from mapcal.segmentation import CSV_COLUMNS, SegmentationConfig, localisation_crlb, segment
+from mapcal.acoustics.midplane import elevation_from_amplitude, midplane_search
+from mapcal.acoustics.segmentation import CSV_COLUMNS, SegmentationConfig, localisation_crlb, segment
 
 FACING_PROBE = np.array([0.0, -1.0, 0.0])  # the disc faces the probe face
 # across the field of view: depth 10-60 mm, lateral ±15 mm, elevation 0 to ±3 mm

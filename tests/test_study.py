@@ -12,7 +12,7 @@ from mapcal.cli import main
 from mapcal.config import Config, config_from_dict
 from mapcal.errors import InputError
 from mapcal.study.runner import CSV_COLUMNS, build_specs, csv_text, default_executor, read_trials_csv, run_study, spec_key
-from mapcal.study.trials import trial
+from mapcal.study.dispatch import trial
 
 TINY = {"n_poses": 24, "n_calibration": 12, "n_evaluation": 12, "fig7_errors_mm": [0.0, 1.0],
         "quick_fig7_errors_mm": [0.0, 1.0], "fig8_points": [8], "fig8_scales": [2.0], "fig8_errors_mm": [1.0],

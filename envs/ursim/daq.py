@@ -1,7 +1,8 @@
 """A DAQ emulator for the virtual controller: after every motion, one frame of both arrays' channel data from
 the simulated arm's state, written atomically into a folder (the interfaces.md NPZ format), as a lab's DAQ
 program would for ``backend.receiver = "npz_dir"``. It also publishes the simulation's truth record there
-(``truth.json``), for evaluation only."""
+(``truth.json``), for evaluation only. The rig it reads is built by the composition root
+(mapcal.cli.rig.simulated_rig_with_daq)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 
-from mapcal.config import Config
 from mapcal.fileio import atomic_write_json
 
 
@@ -28,15 +28,3 @@ class FolderDaq:
         self.receiver.rng = np.random.default_rng([self.seed, 4, self.frames])
         self.receiver.acquire().save(self.folder / f"frame_{self.frames:06d}.npz")
         self.frames += 1
-
-
-def simulated_rig_with_daq(config: Config, folder: str | Path, seed: int):
-    """The simulated arm (seeded mount error, errors, water temperature, as ``mapcal rehearse`` builds it) and
-    a FolderDaq on it; the truth record is written into ``folder``."""
-    from mapcal.protocol import make_rig
-
-    sim_config = config.model_copy(update={"backend": config.backend.model_copy(update={"arm": "sim", "receiver": "sim"})})
-    rig = make_rig(sim_config, seed)
-    daq = FolderDaq(rig.receiver, folder, seed)
-    daq.publish_truth(rig.truth)
-    return rig.arm, daq

@@ -94,11 +94,6 @@ class _Listener:
         for t in threads:
             t.join(timeout=2.0)
 
-    @property
-    def n_connections(self) -> int:
-        with self._lock:
-            return len(self._conns)
-
 
 def _close(sock: socket.socket) -> None:
     try:
@@ -208,19 +203,13 @@ class _Log:
                 return
 
 
-def serve(args) -> int:
-    """``mapcal ursim``: run until SIGINT/SIGTERM/SIGHUP; returns the exit code."""
-    from mapcal.config import load_config
-
-    faults = [parse_fault(spec) for spec in getattr(args, "fault", None) or []]
-
-    config = load_config(getattr(args, "config", None)) if getattr(args, "config", None) else Config()
-    kw = {}
-    daq = None
-    if getattr(args, "daq_dir", None):
-        from envs.ursim.daq import simulated_rig_with_daq
-
-        kw["arm"], daq = simulated_rig_with_daq(config, args.daq_dir, int(getattr(args, "seed", 0) or 0))
+def serve(config: Config | None = None, *, host: str = "127.0.0.1", controller_version: str = "3.15.7",
+          faults: list[tuple[str, int]] = (), arm=None, daq=None) -> int:
+    """``mapcal ursim``: run a virtual controller on ``host`` until SIGINT/SIGTERM/SIGHUP; returns the exit code.
+    ``faults``: (kind, n) pairs (``parse_fault``); ``arm``: the simulated arm to serve (default: a new one from
+    ``config``); ``daq``: the controller's ``on_settled`` hook (a FolderDaq)."""
+    config = config or Config()
+    kw = {} if arm is None else {"arm": arm}
     stop = threading.Event()
 
     def on_signal(signum, frame):  # noqa: ARG001
@@ -228,12 +217,12 @@ def serve(args) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
-        with VirtualController(config, host=args.host, controller_version=args.controller_version, **kw) as vc:
+        with VirtualController(config, host=host, controller_version=controller_version, **kw) as vc:
             vc.controller.on_settled = daq
             vc.controller.on_message = _Log().put
             for kind, n in faults:
                 vc.controller.schedule_fault(kind, n, **({"refuse_s": 1.0} if kind == "drop_connection" else {}))
-            print(f"ursim: virtual UR controller {args.controller_version} on {args.host} "
+            print(f"ursim: virtual UR controller {controller_version} on {host} "
                   f"(RTDE {vc.port('rtde')}, dashboard {vc.port('dashboard')}, script {vc.port('realtime')}); "
                   "Ctrl-C to stop", flush=True)
             while not stop.wait(0.2):
@@ -241,14 +230,8 @@ def serve(args) -> int:
         print("ursim: stopped", flush=True)
         return 0
     except OSError as exc:
-        print(f"error: ursim cannot start on {args.host}: {exc} (is another controller running?)", file=sys.stderr)
+        print(f"error: ursim cannot start on {host}: {exc} (is another controller running?)", file=sys.stderr)
         return 2
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-
-
-if __name__ == "__main__":  # the same as `mapcal ursim`
-    from mapcal.cli import main
-
-    sys.exit(main(["ursim", *sys.argv[1:]]))

@@ -117,7 +117,7 @@ def paper_code_poses(obs, cfg, roll_start: Callable | None = None):
 
     ``roll_start(groups (registration.PoseGroups), partial (G, 4, 4)) -> (G,)`` replaces the star start (evaluation code only:
     the study uses it to measure what a start at the true rolls changes)."""
-    from . import estimators as est
+    from . import fit as est
     from .registration import pose_groups, register_partial
     from .invariants import recover_rolls
 
@@ -142,7 +142,7 @@ def paper_code(obs, cfg, roll_start: Callable | None = None):
     """The authors' code (github hzhang61/us_calibration): all-pairs joint roll fit, their AX=XB fit.
 
     Through the estimators' observability gate (estimators._result): Unobservable above the configured SD."""
-    from . import estimators as est
+    from . import fit as est
 
     est.check_observations(obs, cfg)
     groups, a = paper_code_poses(obs, cfg, roll_start)

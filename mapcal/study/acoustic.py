@@ -30,7 +30,7 @@ CHUNK = 64  # acquisitions synthesised and segmented together (bounds memory: 64
 def _segment_all(image_mm: np.ndarray, axis_in_image: np.ndarray, config, rng):
     """Segmented (lateral, axial, elevation, range, ok, is3d) per acquisition from synthesised channel data."""
     from envs.acoustics import synthesize
-    from mapcal.segmentation import segment
+    from mapcal.acoustics.segmentation import segment
 
     parts = []
     for i in range(0, len(image_mm), CHUNK):
@@ -44,7 +44,7 @@ def acoustic_trial(spec: dict, cfg: StudyConfig) -> list[dict]:
     """Calibrate from segmented channel data; score against truth; the bound for Gaussian errors of the size the
     segmentation made here (truth-side RMS per axis)."""
     from envs.scene import random_mount_error
-    from mapcal.plan import layout_offsets_mm
+    from mapcal.protocol.plan import layout_offsets_mm
 
     rng, bound_rng = trial_rngs(spec)
     config = config_from_dict(spec["full_config"], "study config")

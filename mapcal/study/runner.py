@@ -17,7 +17,8 @@ from mapcal.config import Config
 from mapcal.errors import InputError
 from mapcal.fileio import atomic_write_json, atomic_write_text
 
-from .trials import METRICS, SWEEPS, trial
+from .dispatch import trial
+from .trials import METRICS, SWEEPS
 
 KEY_COLUMNS = ("study", "cell_id", "repeat", "seed")
 PARAM_COLUMNS = ("distribution", "array", "n_points", "scale", "phantom_mm", "seg_mm", "oop_mm", "snr_db")
@@ -105,7 +106,7 @@ def read_trials_csv(path) -> list[dict]:
 
 # ------------------------------------------------------------------------------------------------- runner
 def _limit_worker_blas() -> None:  # ProcessPoolExecutor initializer (module level: picklable)
-    from .trials import _single_threaded_blas
+    from .dispatch import _single_threaded_blas
 
     _single_threaded_blas()
 
@@ -115,7 +116,7 @@ def default_executor(workers: int | None = None) -> Executor:
     import multiprocessing
 
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["mapcal.study.trials"])
+    ctx.set_forkserver_preload(["mapcal.study.dispatch"])
     return ProcessPoolExecutor(max_workers=workers or os.cpu_count() or 1, mp_context=ctx, initializer=_limit_worker_blas)
 
 

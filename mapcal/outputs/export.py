@@ -18,7 +18,6 @@ import datetime as _dt
 import json
 import math
 import os
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,7 +25,6 @@ import numpy as np
 
 from mapcal import __version__
 from mapcal.errors import InputError
-from mapcal.fileio import atomic_write_text
 
 CALIBRATION_FORMAT = "mapcal.calibration/1"
 EXPORT_FORMAT = "mapcal.export/1"
@@ -50,7 +48,7 @@ class ImageGeometry:
 
 
 def thumbnail_geometry(config) -> ImageGeometry:
-    """Where the thumbnail mapcal writes (mapcal.sequence.thumbnail: column i = linear-array element i, row j =
+    """Where the thumbnail mapcal writes (mapcal.outputs.sequence.thumbnail: column i = linear-array element i, row j =
     samples [j·d, (j+1)·d) of the channel data, d = ``sequence.decimation``) lies in the image plane: columns at
     the element positions (pitch apart, centred on x = 0), row j at the range of its centre sample
     (t0 + (j·d + (d-1)/2)/fs)·c with c the speed of sound the pipeline assumes."""
@@ -215,112 +213,3 @@ def read_calibration(path) -> Calibration:
         raise InputError(f"{source}: residual_rms_mm must be a number (mm) or null, got {rms!r}")
     date = _dt.datetime.fromtimestamp(os.stat(path).st_mtime, _dt.timezone.utc).date().isoformat()
     return Calibration(X, None if rms is None else float(rms), date, path, run_dir, doc)
-
-
-# ------------------------------------------------------------------------------------------------ command
-def _numbers(values, n: tuple[int, ...], option: str, kind=float, lo=None, hi=None) -> list | None:
-    """``values`` (strings from argparse) as ``kind``: a count in ``n``, each in [lo, hi] (lo excluded for
-    floats); InputError naming ``option`` and the range otherwise."""
-    if values is None:
-        return None
-    rng = f"in ({lo}, {hi}]" if kind is float else f"in [{lo}, {hi}]"
-    what = f"{option} takes {' or '.join(map(str, n))} {'number' if kind is float else 'integer'}(s) {rng}"
-    if len(values) not in n:
-        raise InputError(f"{what}, got {len(values)}")
-    try:
-        out = [kind(v) for v in values]
-    except ValueError:
-        raise InputError(f"{what}, got {' '.join(values)!r}") from None
-    ok = (lambda v: math.isfinite(v) and lo < v <= hi) if kind is float else (lambda v: lo <= v <= hi)
-    if lo is not None and not all(ok(v) for v in out):
-        raise InputError(f"{what}, got {' '.join(values)}")
-    return out
-
-
-def _geometry(args, config) -> ImageGeometry:
-    """The PLUS image from the options; every one left out takes the thumbnail's value (thumbnail_geometry), except
-    the origin, which is centred laterally at the probe face once the size or spacing is the user's own."""
-    thumb = thumbnail_geometry(config)
-    spacing = _numbers(args.pixel_spacing_mm, (1, 2), "--pixel-spacing-mm", float, 0, 10)
-    size = _numbers(args.image_size, (2,), "--image-size", int, 1, 65535)
-    origin = _numbers(args.image_origin_mm, (2,), "--image-origin-mm", float, -1000, 1000)
-    sx, sy = (spacing * 2)[:2] if spacing else thumb.spacing_mm
-    width, height = size if size else (thumb.width, thumb.height)
-    if origin is None:
-        origin = thumb.origin_mm if not (spacing or size) else (-(width - 1) / 2 * sx, 0.0)
-    return ImageGeometry(int(width), int(height), (float(sx), float(sy)), (float(origin[0]), float(origin[1])))
-
-
-def _config_for(args, calibration_run: Path | None):
-    """The config that sets the default image geometry: --config, else the run's config.json, else the defaults."""
-    from mapcal.config import Config, config_from_dict, load_config
-
-    if args.config:
-        return load_config(args.config)
-    if calibration_run is not None and (calibration_run / "config.json").is_file():
-        from mapcal.dataset import _read_json_file
-
-        doc = _read_json_file(calibration_run / "config.json", "")
-        if not isinstance(doc, dict):
-            raise InputError(f"{str(calibration_run / 'config.json')!r} is not a config (a JSON object); restore it "
-                             "from a backup of the run, or give --config F.toml")
-        return config_from_dict(doc, f"{calibration_run}/config.json")
-    return Config()
-
-
-def _write(out, text: str, what: str) -> None:
-    if out:  # output_file() was checked before any work
-        atomic_write_text(out, text)
-        print(f"wrote {out}: {what}", file=sys.stderr)
-    else:
-        print(text, end="")
-
-
-def _check_suffix(out, suffixes: tuple[str, ...], fmt: str) -> None:
-    if out and not str(out).lower().endswith(suffixes):
-        raise InputError(f"--format {fmt} writes a {' or '.join(suffixes)} file; give --out NAME{suffixes[0]}")
-
-
-def export_command(args) -> int:
-    """``mapcal export SOURCE --format plus|slicer|json|plus-sequence``."""
-    if args.format is None:
-        raise InputError(f"give --format: one of {', '.join(FORMATS)}")
-    fmt = str(args.format).lower()
-    if fmt not in FORMATS:
-        raise InputError(f"unknown --format {args.format!r}; choose one of {', '.join(FORMATS)}")
-    orientation = check_orientation(args.orientation)
-    frame = str(args.image_frame).lower()
-    if frame not in ("mapcal", "plus"):
-        raise InputError(f"--image-frame must be mapcal (mm, origin at the element row) or plus (PLUS's pixels), "
-                         f"got {args.image_frame!r}")
-    if fmt == "plus-sequence":
-        from mapcal.sequence import sequence_command
-
-        return sequence_command(args, orientation)
-    _check_suffix(args.out, {"plus": (".xml",), "slicer": (".tfm", ".txt"), "json": (".json",)}[fmt], fmt)
-    if args.out:
-        from mapcal.fileio import output_file
-
-        output_file(args.out)
-    cal = read_calibration(args.source)
-    geometry = _geometry(args, _config_for(args, cal.run_dir))
-    image_to_probe = cal.image_to_tcp @ pixel_to_image_mm(geometry, orientation)
-    notes = plus_notes(geometry, orientation, str(cal.path))
-    if fmt == "plus":
-        _write(args.out, to_plus_xml(image_to_probe, error_mm=cal.residual_rms_mm, date=cal.date, notes=notes),
-               "PLUS CoordinateDefinitions with the ImageToProbe transform (Image in pixels, Probe = TCP, mm)")
-        return 0
-    M = image_to_probe if frame == "plus" else cal.image_to_tcp
-    if fmt == "slicer":
-        _write(args.out, to_itk_transform(M), "ITK transform (LPS, resampling); Slicer shows "
-               + ("PLUS's ImageToProbe (pixels -> TCP mm)" if frame == "plus" else "image_to_tcp (image mm -> TCP mm)"))
-        return 0
-    doc = {"format": EXPORT_FORMAT, "from": "plus_image" if frame == "plus" else "image", "to": "tcp",
-           "units": "pixels -> mm" if frame == "plus" else "mm", "matrix": M.tolist(),
-           "residual_rms_mm": cal.residual_rms_mm, "date": cal.date, "source": str(cal.path),
-           "method": cal.doc.get("method")}
-    if frame == "plus":
-        doc.update({"orientation": orientation, "image_size_px": [geometry.width, geometry.height],
-                    "pixel_spacing_mm": list(geometry.spacing_mm), "first_pixel_in_image_mm": list(geometry.origin_mm)})
-    _write(args.out, json.dumps(doc, indent=2) + "\n", f"JSON 4x4 ({doc['from']} -> tcp, {doc['units']})")
-    return 0

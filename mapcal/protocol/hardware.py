@@ -1,6 +1,6 @@
 """Backends for the physical rig: the UR arm through ur_rtde, and a lab DAQ that writes NPZ files.
 
-Both implement the interfaces of ``mapcal.backends``. Safety checks happen before any motion: every target
+Both implement the interfaces of ``mapcal.protocol.backends``. Safety checks happen before any motion: every target
 must lie in the configured workspace box, and a protective or emergency stop reported by the controller ends
 the run with ``RigStopped`` (the protocol keeps everything recorded so far and tells the user to resume).
 """
@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mapcal.channel_data import ChannelData
+from mapcal.acoustics.channel_data import ChannelData
 from mapcal.config import BackendConfig, RigConfig
-from mapcal.errors import InputError
+from mapcal.errors import InputError, RigStopped  # RigStopped: re-exported
 
 
 WATCH_S = 0.02  # s between the watchdog's looks at the ur_rtde process while it works on a request
@@ -37,10 +37,6 @@ def _timeout_s(distance: float, speed: float, acceleration: float) -> float:
     return 10.0 + 3.0 * (distance / max(speed, 1e-6) + speed / max(acceleration, 1e-6))
 
 
-class RigStopped(RuntimeError):
-    """The arm or the receiver stopped the run (protective stop, emergency stop, lost connection, no data)."""
-
-
 def check_workspace(tcp_poses: np.ndarray, backend: BackendConfig) -> None:
     """InputError naming the first TCP target (m, Base) outside the workspace box."""
     pos = np.asarray(tcp_poses, dtype=float).reshape(-1, 6)[:, :3]
@@ -55,7 +51,7 @@ def check_workspace(tcp_poses: np.ndarray, backend: BackendConfig) -> None:
 
 
 class _Worker:
-    """The ur_rtde client process (mapcal.rtde_worker) and its watchdog: every request waits with a deadline,
+    """The ur_rtde client process (mapcal.protocol.rtde_worker) and its watchdog: every request waits with a deadline,
     and a dead, silent or stuck child becomes ``RigStopped("lost the connection to the UR controller at
     HOST")`` (the child is then killed). Messages are JSON (``send_bytes``), never pickles."""
 
@@ -67,11 +63,11 @@ class _Worker:
         self.host = host
         ours, theirs = socket.socketpair()
         self.log = tempfile.TemporaryFile()  # ur_rtde's console output; read back only to explain an abort
-        package_root = str(Path(__file__).resolve().parent.parent)
+        package_root = str(Path(__file__).resolve().parents[2])
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))}
         with theirs:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "mapcal.rtde_worker", str(theirs.fileno()), host, str(os.getpid())],
+                [sys.executable, "-m", "mapcal.protocol.rtde_worker", str(theirs.fileno()), host, str(os.getpid())],
                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, stdout=self.log, stderr=self.log, env=env)
         self.conn = Connection(ours.detach())
         self.next_id = 0
@@ -186,7 +182,7 @@ class _Worker:
 
 class RtdeArm:
     """The UR arm through the unmodified ur_rtde client (``RTDEControlInterface`` / ``RTDEReceiveInterface``),
-    which runs in a child process (mapcal.rtde_worker): this process never blocks in ur_rtde, and ur_rtde's
+    which runs in a child process (mapcal.protocol.rtde_worker): this process never blocks in ur_rtde, and ur_rtde's
     own aborts cannot take the run down. A controller that dies, goes silent or stops answering ends the run
     with ``RigStopped`` within ``LOST_S`` (moves: within their planned duration's bound, ``_timeout_s``).
     ``settle_s``: the wait after every moveL before its pose is read and the data acquired (vibration)."""

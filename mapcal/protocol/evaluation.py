@@ -10,7 +10,7 @@ from mapcal.calibration.geometry import transform_error
 from mapcal.calibration.metrics import accuracy, precision, reconstruct_in_base, target_registration_error
 from mapcal.calibration.observations import Observations, write_observations_csv
 from mapcal.config import Config
-from mapcal.dataset import RunDirectory
+from mapcal.protocol.dataset import RunDirectory
 from mapcal.errors import InputError, Unobservable
 
 
@@ -110,7 +110,7 @@ def run_observations(run: RunDirectory) -> Observations:
     rows = run.read_json("midplane.json").get("rows") or []
     if not rows:
         return obs
-    from mapcal.plan import Plan
+    from mapcal.protocol.plan import Plan
 
     group = int(Plan.from_json(run.read_json("plan.json")).group.max()) + 1  # after every planned orientation
     rng = np.array([r["range_mm"] for r in rows])
@@ -121,11 +121,12 @@ def run_observations(run: RunDirectory) -> Observations:
         np.concatenate([obs.range_mm, rng]), np.concatenate([obs.midplane, np.ones(len(rows), bool)]))
 
 
-def report_run(run: RunDirectory, config: Config, recorder=None) -> dict:
+def report_run(run: RunDirectory, config: Config, recorder=None, *, rig_frames=None) -> dict:
     """Calibrate a completed run, write observations.csv, calibration.json, evaluation.json, residuals.png and
     report.html, and log the calibration (and, in simulation, the truth) to ``recorder``; returns the summary
-    (with ``results`` holding the CalibrationResult objects)."""
-    from mapcal.report import write_report
+    (with ``results`` holding the CalibrationResult objects). ``rig_frames(run, config)``: the rig's rendered
+    pictures for the report (the simulated rig's; None: none)."""
+    from mapcal.outputs.report import write_report
 
     obs = run_observations(run)
     write_observations_csv(run.path / "observations.csv", obs)
@@ -141,5 +142,5 @@ def report_run(run: RunDirectory, config: Config, recorder=None) -> dict:
         recorder.log_calibration(default, summary, obs, ok_index)
         if run.truth is not None:
             recorder.log_truth(run.truth)  # simulation only: truth is read here, in evaluation code
-    write_report(run, config, obs, summary)
+    write_report(run, config, obs, summary, rig_frames=rig_frames)
     return summary

@@ -128,7 +128,7 @@ def acquisition_filename(index: int) -> str:
 def _frozen_array(value, name: str, shape: tuple[int, ...] | None, dtype=float) -> np.ndarray:
     a = np.array(value, dtype=dtype, copy=True)
     if shape is not None and a.shape != shape:
-        raise ValueError(f"Acquisition.{name} has shape {a.shape}, expected {shape}")
+        raise InputError(f"Acquisition.{name} has shape {a.shape}, expected {shape}")
     a.flags.writeable = False
     return a
 
@@ -149,7 +149,7 @@ class Acquisition:
     time_s:    robot (or simulation) time stamp of the acquisition (s)
     rf, rf2:   optional raw channel data of the first / second array, (n_elements, n_samples), int16 or float
     thumbnail: optional (n_rows, n_elements) uint8 image of the first array's channel data (element x range,
-               mapcal.sequence.thumbnail), the frame image of the run's PLUS sequence file
+               mapcal.outputs.sequence.thumbnail), the frame image of the run's PLUS sequence file
     """
 
     index: int
@@ -174,16 +174,16 @@ class Acquisition:
         for name in _SCALAR_INT:
             value = getattr(self, name)
             if isinstance(value, (bool, np.bool_)) or np.asarray(value).ndim != 0 or int(value) != value:
-                raise ValueError(f"Acquisition.{name} must be an integer, got {value!r}")
+                raise InputError(f"Acquisition.{name} must be an integer, got {value!r}")
             put(name, int(value))
         if self.index < 0:
-            raise ValueError(f"Acquisition.index must be >= 0, got {self.index}")
+            raise InputError(f"Acquisition.index must be >= 0, got {self.index}")
         for name, n in _VECTORS.items():
             put(name, _frozen_array(getattr(self, name), name, (n,)))
         for name in _SCALAR_FLOAT:
             put(name, float(getattr(self, name)))
         if np.asarray(self.ok).ndim != 0:
-            raise ValueError(f"Acquisition.ok must be a bool, got {self.ok!r}")
+            raise InputError(f"Acquisition.ok must be a bool, got {self.ok!r}")
         put("ok", bool(self.ok))
         for name in ("rf", "rf2"):
             value = getattr(self, name)
@@ -191,28 +191,28 @@ class Acquisition:
                 continue
             a = np.asarray(value)
             if a.dtype.kind not in "iuf":
-                raise ValueError(f"Acquisition.{name} must be an int16 or float array, got dtype {a.dtype}")
+                raise InputError(f"Acquisition.{name} must be an int16 or float array, got dtype {a.dtype}")
             if a.ndim != 2:
-                raise ValueError(f"Acquisition.{name} must have shape (n_elements, n_samples), got {a.shape}")
+                raise InputError(f"Acquisition.{name} must have shape (n_elements, n_samples), got {a.shape}")
             put(name, _frozen_array(a, name, None, dtype=a.dtype))
         if self.thumbnail is not None:
             a = np.asarray(self.thumbnail)
             if a.dtype != np.uint8 or a.ndim != 2:
-                raise ValueError(f"Acquisition.thumbnail must be a 2-D uint8 image, got {a.dtype} {a.shape}")
+                raise InputError(f"Acquisition.thumbnail must be a 2-D uint8 image, got {a.dtype} {a.shape}")
             put("thumbnail", _frozen_array(a, "thumbnail", None, dtype=np.uint8))
         if not (np.all(np.isfinite(self.tcp_pose)) and np.all(np.isfinite(self.q)) and math.isfinite(self.time_s)):
-            raise ValueError(f"acquisition {self.index}: tcp_pose, q and time_s must be finite")
+            raise InputError(f"acquisition {self.index}: tcp_pose, q and time_s must be finite")
         if np.any(np.isinf(self.image_mm)) or math.isinf(self.range_mm):
-            raise ValueError(f"acquisition {self.index}: image_mm and range_mm are finite or NaN (unknown), not inf")
+            raise InputError(f"acquisition {self.index}: image_mm and range_mm are finite or NaN (unknown), not inf")
         if self.ok:
             known = np.isfinite(self.image_mm)
             if not known[0]:
-                raise ValueError(f"acquisition {self.index} is ok but its lateral_mm is unknown")
+                raise InputError(f"acquisition {self.index} is ok but its lateral_mm is unknown")
             if known[1] != known[2]:
-                raise ValueError(f"acquisition {self.index}: image_mm knows axial or elevation but not both; "
+                raise InputError(f"acquisition {self.index}: image_mm knows axial or elevation but not both; "
                                  "give both or neither (and range_mm)")
             if not known[1] and not math.isfinite(self.range_mm):
-                raise ValueError(f"acquisition {self.index} is ok but knows neither axial/elevation nor range_mm")
+                raise InputError(f"acquisition {self.index} is ok but knows neither axial/elevation nor range_mm")
 
     def __eq__(self, other):
         if not isinstance(other, Acquisition):
@@ -254,7 +254,7 @@ class Acquisition:
             for k in (*_SCALAR_INT, *_SCALAR_FLOAT, "ok"):
                 v = np.asarray(data[k])
                 if v.ndim != 0:
-                    raise ValueError(f"{k!r} must be a scalar, got shape {v.shape}")
+                    raise InputError(f"{k!r} must be a scalar, got shape {v.shape}")
                 kw[k] = v.item()
             for k in _VECTORS:
                 kw[k] = data[k]
@@ -302,12 +302,12 @@ def _read_json_file(path: Path, what: str):
 
 def _check_json_name(name: str) -> str:
     if not isinstance(name, str) or not name.endswith(".json") or name.startswith(".") or Path(name).name != name:
-        raise ValueError(f"run-directory JSON names are plain file names ending in .json, got {name!r}")
+        raise InputError(f"run-directory JSON names are plain file names ending in .json, got {name!r}")
     return name
 
 
 def _n_planned(plan_json, n_planned: int | None) -> int | None:
-    """``n_planned`` if given, else what the plan says: its ``n_planned`` or ``n_acquisitions`` (mapcal.plan), or
+    """``n_planned`` if given, else what the plan says: its ``n_planned`` or ``n_acquisitions`` (mapcal.protocol.plan), or
     the length of its ``acquisitions`` list; None if it says nothing."""
     if n_planned is None and isinstance(plan_json, dict):
         for key in ("n_planned", "n_acquisitions"):
@@ -585,7 +585,7 @@ class RunDirectory:
         if _check_json_name(name) == "plan.json":
             return self._set_plan(_jsonable(obj))
         if name in _RECORD_FILES:
-            raise ValueError(f"{name} is written once by RunDirectory.create (status.json by mark_complete)")
+            raise InputError(f"{name} is written once by RunDirectory.create (status.json by mark_complete)")
         path = self.path / name
         atomic_write_json(path, _jsonable(obj))
         return path
@@ -627,7 +627,7 @@ class RunDirectory:
         """Write status.json: "running" (acquiring; left as is by a kill), "complete", or "stopped" (protective
         stop, lost connection, user interrupt...) with a message the CLI shows with the resume command."""
         if status not in STATUSES:
-            raise ValueError(f"status must be one of {', '.join(STATUSES)}, got {status!r}")
+            raise InputError(f"status must be one of {', '.join(STATUSES)}, got {status!r}")
         atomic_write_json(self.path / "status.json", {
             "status": status,
             "message": str(message),

@@ -3,7 +3,7 @@
 :func:`midplane_search` finds the elevational offset that puts the active element in the linear array's midplane
 (maximum received amplitude). It only sees a callable ``acquire(offset_mm) -> amplitude``, so the same code
 drives the simulation and the real arm: ``acquire`` translates the probe along its elevational axis (image z)
-by ``offset_mm`` relative to the start pose and returns :attr:`mapcal.segmentation.SegmentationResult.amplitude`
+by ``offset_mm`` relative to the start pose and returns :attr:`mapcal.acoustics.segmentation.SegmentationResult.amplitude`
 (NaN or <= 0 when there is no arrival). The element's elevation in the start pose is then ``+offset_mm``.
 
 :func:`elevation_from_amplitude` (beyond the paper) estimates |elevation| of a linear-array acquisition from its

@@ -1,4 +1,4 @@
-"""The protocol end to end: rig → midplane search → plan → acquisition loop → run directory → calibration.
+"""The protocol loop: rig → midplane search → plan → acquisition loop → run directory → calibration.
 
 The same code drives the simulated rig and the physical one; the config's ``[backend]`` section is the only
 switch. Randomness is keyed by (seed, acquisition index), so a resumed run draws exactly what an uninterrupted
@@ -7,35 +7,33 @@ one would have drawn.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
-from pathlib import Path
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from mapcal.backends import Arm, Receiver
-from mapcal.calibration.geometry import apply, make_transform, pose_to_transform, transform_to_pose
+from mapcal.acoustics.midplane import midplane_search
+from mapcal.acoustics.segmentation import segment
+from mapcal.calibration.geometry import apply, pose_to_transform, transform_to_pose
 from mapcal.config import Config
-from mapcal.dataset import Acquisition, RunDirectory
 from mapcal.errors import InputError
-from mapcal.hardware import NpzDirectoryReceiver, RigStopped, RtdeArm, check_workspace
-from mapcal.midplane import midplane_search
-from mapcal.plan import Plan, build_plan
-from mapcal.recording import NullRecorder
-from mapcal.segmentation import segment
-from mapcal.sequence import thumbnail
+from mapcal.outputs.recording import NullRecorder
+from mapcal.outputs.sequence import thumbnail
+from mapcal.probe import cad_image_to_tcp_mm
+from mapcal.protocol.backends import Arm, Receiver
+from mapcal.protocol.dataset import Acquisition, RunDirectory
+from mapcal.protocol.hardware import RigStopped, check_workspace
+from mapcal.protocol.plan import Plan, build_plan
 
 
 @dataclass
 class Rig:
     """The backends of one run. ``check`` validates TCP targets (reachability, collisions) before any motion;
     ``reseed`` keys the simulation's noise by acquisition; ``truth`` is the simulation's truth record;
-    ``recorder`` logs the run to rerun (mapcal.recording; a NullRecorder records nothing)."""
+    ``recorder`` logs the run to rerun (mapcal.outputs.recording; a NullRecorder records nothing)."""
 
     arm: Arm
     receiver: Receiver
@@ -46,63 +44,7 @@ class Rig:
     stop_errors: tuple = (RigStopped,)
     timers: dict = field(default_factory=lambda: dict.fromkeys(("motion", "acoustics", "segmentation", "recording"), 0.0))
     recorder: object = field(default_factory=NullRecorder)
-
-
-def cad_image_to_tcp_mm(config: Config) -> np.ndarray:
-    """The nominal (CAD) X from the config, (4, 4) mm: the only X the pipeline knows before calibrating."""
-    rig = config.rig
-    return make_transform(Rotation.from_rotvec(rig.cad_image_to_tcp_rotvec).as_matrix(), np.asarray(rig.cad_image_to_tcp_mm))
-
-
-def make_rig(config: Config, seed: int) -> Rig:
-    """Backends from ``config.backend`` (simulation: scene with a seeded mount error, arm, receiver)."""
-    b = config.backend
-    if b.arm == "sim":
-        from envs.arm import SimulatedArm
-        from envs.receiver import SimulatedReceiver
-        from envs.scene import build_scene, random_mount_error
-
-        rng_mount, rng_arm, rng_water = np.random.default_rng([seed, 0]).spawn(3)
-        scene = build_scene(config, random_mount_error(rng_mount, config.simulation))
-        arm = SimulatedArm(scene, config, rng_arm)
-        arm.snap_settled = True  # a resumed run then repeats an uninterrupted one exactly
-        error_c = config.simulation.water_temperature_error_c
-        water_c = config.medium.temperature_c + float(rng_water.uniform(-error_c, error_c))
-        if b.receiver == "sim":
-            receiver = SimulatedReceiver(arm, config, np.random.default_rng([seed, 1]), true_temperature_c=water_c)
-        else:
-            receiver = NpzDirectoryReceiver(_npz_dir(config), b.receiver_timeout_s, latest=b.npz_latest)
-
-        def reseed(index: int) -> None:
-            arm.reseed(np.random.default_rng([seed, 2, index]))
-            if isinstance(receiver, SimulatedReceiver):
-                receiver.rng = np.random.default_rng([seed, 3, index])
-
-        truth = {
-            "image_to_tcp": arm.true_image_to_tcp_mm().tolist(),
-            "element_in_base_mm": arm.true_element_in_base_mm().tolist(),
-            "cad_image_to_tcp": cad_image_to_tcp_mm(config).tolist(),
-            "mount_error": scene.mount_error_mm.tolist(),
-            "dh_delta": arm.true_dh_delta.tolist(),
-            "water_temperature_c": water_c,
-        }
-        from envs.arm import ProtectiveStop
-
-        return Rig(arm, receiver, "sim", check=arm.check_poses, reseed=reseed, truth=truth,
-                   stop_errors=(RigStopped, ProtectiveStop))
-    if b.receiver == "sim":
-        raise InputError("backend.receiver = 'sim' needs backend.arm = 'sim'; the physical arm needs 'npz_dir'")
-    receiver = NpzDirectoryReceiver(_npz_dir(config), b.receiver_timeout_s, latest=b.npz_latest)
-    arm = RtdeArm(b, config.rig, settle_s=config.protocol.settle_time_s)
-    truth_file = Path(_npz_dir(config)) / "truth.json"  # published by `mapcal ursim --daq-dir` (simulation only)
-    truth = json.loads(truth_file.read_text()) if truth_file.is_file() else None
-    return Rig(arm, receiver, "ur_rtde", truth=truth)
-
-
-def _npz_dir(config: Config) -> str:
-    if not config.backend.npz_dir:
-        raise InputError("backend.receiver = 'npz_dir' needs backend.npz_dir, the folder the DAQ writes into")
-    return config.backend.npz_dir
+    links: Callable[[], object] | None = None
 
 
 def _measure(receiver: Receiver):

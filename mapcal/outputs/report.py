@@ -2,7 +2,7 @@
 a glance. The calibration X with its uncertainty, a table of accuracy and precision like the paper's Table 1,
 the residuals, the pose set, the midplane searches and, in simulation, a rendered frame of the rig.
 
-Evaluation code writes it (``mapcal.evaluation.report_run``; ``mapcal report RUN_DIR`` regenerates it); it may
+Evaluation code writes it (``mapcal.protocol.evaluation.report_run``; ``mapcal report RUN_DIR`` regenerates it); it may
 read the run's truth record, which only the simulation has.
 """
 
@@ -147,24 +147,6 @@ def midplane_figure(midplane: dict, extra_lateral_mm=()) -> bytes:
     return _png(fig)
 
 
-def rig_frames(run, config, width: int = 640, height: int = 480) -> list[tuple[str, bytes]]:
-    """Simulation only: PNGs of the MuJoCo rig (the probe mounted with the run's true mount error) at the
-    joints of the first midplane row, from the whole-rig and the tank cameras."""
-    from envs.scene import build_scene, render
-
-    plt = _pyplot()
-    mid = run.read_json("midplane.json")
-    q = np.asarray(mid["rows"][0]["q"], float)
-    scene = build_scene(config, np.asarray(run.truth["mount_error"], float))
-    data = scene.make_data(q)
-    out = []
-    for camera in ("rig", "tank"):
-        buf = io.BytesIO()
-        plt.imsave(buf, render(scene, data, width, height, camera=camera), format="png")
-        out.append((camera, buf.getvalue()))
-    return out
-
-
 # ---------------------------------------------------------------------------------------------------- HTML
 _STYLE = """
 body{font-family:system-ui,sans-serif;margin:2em auto;max-width:1150px;color:#222}
@@ -263,10 +245,10 @@ def render_html(run, config, obs, summary: dict, figures: list[tuple[str, bytes]
             f"<style>{_STYLE}</style></head><body>{''.join(parts)}</body></html>\n")
 
 
-def write_report(run, config, obs, summary: dict) -> None:
+def write_report(run, config, obs, summary: dict, *, rig_frames=None) -> None:
     """Write ``report.html`` into the run directory (atomically). Figures: residuals.png (written before),
-    the pose set, the midplane searches, and in simulation the rendered rig (skipped with a note if offscreen
-    rendering is not available)."""
+    the pose set, the midplane searches, and the rig's own pictures, ``rig_frames(run, config) -> [(camera,
+    png)]`` (the simulated rig renders itself; skipped with a note if offscreen rendering is not available)."""
     figures, notes = [], []
     residuals = run.path / "residuals.png"
     if residuals.is_file():
@@ -275,7 +257,8 @@ def write_report(run, config, obs, summary: dict) -> None:
     if (run.path / "midplane.json").is_file():
         figures.append(("Midplane searches", midplane_figure(run.read_json("midplane.json"),
                                                              config.midplane.extra_lateral_mm)))
-    if run.truth is not None and "mount_error" in run.truth and (run.path / "midplane.json").is_file():
+    if rig_frames is not None and run.truth is not None and "mount_error" in run.truth \
+            and (run.path / "midplane.json").is_file():
         try:
             for camera, png in rig_frames(run, config):
                 figures.append((f"The simulated rig at the midplane pose (camera {camera!r})", png))

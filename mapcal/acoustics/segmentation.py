@@ -22,7 +22,6 @@ from __future__ import annotations
 import csv
 import functools
 import io
-import sys
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -795,8 +794,8 @@ def _get(cd, key):
 
 
 def _validate(cd, source: str = "channel data") -> None:
-    """InputError (one line) for bad channel data (mapcal.channel_data's checks plus segmentation's needs)."""
-    from mapcal.channel_data import _check  # noqa: PLC0415
+    """InputError (one line) for bad channel data (mapcal.acoustics.channel_data's checks plus segmentation's needs)."""
+    from mapcal.acoustics.channel_data import _check  # noqa: PLC0415
 
     d = {k: _get(cd, k) for k in ("rf", "fs", "t0", "sos", "elements_mm", "rf2", "elements2_mm", "f0", "pulse")}
     _check(d, source)
@@ -990,25 +989,3 @@ def result_to_csv(result: SegmentationResult) -> str:
                     _fmt(result.sd_elevation_mm[i], 5), _fmt(result.sd_range_mm[i], 5),
                     int(result.n_elements[i]), _fmt(snr2[i], 2)])
     return buf.getvalue()
-
-
-def segment_command(args) -> int:
-    """``mapcal segment F.npz [--out F.csv] [--config F.toml]``: CSV of positions per acquisition."""
-    from mapcal.channel_data import ChannelData  # noqa: PLC0415
-    from mapcal.fileio import atomic_write_text  # noqa: PLC0415
-
-    from mapcal.fileio import output_file  # noqa: PLC0415
-
-    if getattr(args, "out", None):
-        output_file(args.out)
-    settings = load_settings(getattr(args, "config", None))
-    data = ChannelData.load(args.npz)
-    result = segment(data, settings)
-    text = result_to_csv(result)
-    if getattr(args, "out", None):
-        atomic_write_text(args.out, text)
-        n_ok = int(result.ok.sum())
-        print(f"segment: {n_ok}/{result.n_acq} acquisitions with an arrival -> {args.out}", file=sys.stderr)
-    else:
-        sys.stdout.write(text)
-    return 0

@@ -1,4 +1,6 @@
-"""The ``mapcal`` command line. Each subcommand parses its arguments here and calls one function elsewhere.
+"""The ``mapcal`` command line: one module per command (rehearse and run: run.py, calibrate.py, ursim.py,
+segment.py, study.py, view.py, report.py, export.py); this module parses and dispatches. The rig is built by
+the composition root, rig.py.
 
 Exit status: 0 success; 2 bad input, a stopped or interrupted run (one ``error: ...`` line on stderr, no
 traceback); 1 anything else. ``run`` and ``rehearse`` treat SIGTERM and SIGHUP like Ctrl-C: the arm is stopped,
@@ -13,7 +15,30 @@ import re
 import signal
 import sys
 
-from mapcal.errors import InputError, plain_numbers
+from mapcal import __version__
+from mapcal.config import DEFAULT_VIEWER
+from mapcal.errors import MapcalError, plain_numbers
+
+DESCRIPTION = """\
+Calibrate a robot-held ultrasound probe (X = image_to_tcp) with one active element that pure robot
+translations turn into a multi-point phantom. Start with `mapcal rehearse` (the whole protocol on a simulated
+UR5, about 4 minutes), then `mapcal view` / the run's report.html; on the physical arm, `mapcal run`."""
+
+EXAMPLES = """\
+examples:
+  mapcal rehearse --out runs/first               the protocol in simulation: calibration.json and report.html
+  mapcal run --config configs/ur5.toml           the protocol on the physical arm the config names
+  mapcal run --resume runs/first                 continue an interrupted run
+  mapcal calibrate runs/first --method list      the estimators; then --method NAME [--out F.json]
+  mapcal calibrate --observations obs.csv        X from an observations table
+  mapcal ursim --daq-dir /tmp/daq                a virtual UR controller (ur_rtde talks to it) with a DAQ folder
+  mapcal segment frame.npz --out frame.csv       active-point positions from channel data
+  mapcal study --quick                           the paper's simulation study (Figs 7-8, Table 1)
+  mapcal view runs/first                         open the run's rerun recording
+  mapcal report runs/first                       calibrate and evaluate a run again, rewrite report.html
+  mapcal export runs/first --format plus --out x.xml   the calibration for PLUS (also slicer, json, plus-sequence)
+
+`mapcal COMMAND --help` lists a command's options."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -50,66 +75,19 @@ def _default_mujoco_gl() -> None:
         os.environ["MUJOCO_GL"] = "egl"
 
 
-def _cmd_calibrate(args) -> int:
-    from mapcal.commands import calibrate_command
+def _cmd(module: str, function: str):
+    """The handler of a command: ``function`` of ``mapcal.cli.<module>``, imported when the command runs (so
+    ``mapcal --help`` and a bad option stay fast)."""
+    def run(args) -> int:
+        import importlib
 
-    return calibrate_command(args)
+        return getattr(importlib.import_module(f"mapcal.cli.{module}"), function)(args)
 
-
-def _cmd_segment(args) -> int:
-    from mapcal.segmentation import segment_command
-
-    return segment_command(args)
-
-
-def _cmd_study(args) -> int:
-    from mapcal.study.command import study_command
-
-    return study_command(args)
-
-
-def _cmd_ursim(args) -> int:
-    if args.daq_dir:
-        from mapcal.fileio import output_folder
-
-        output_folder(args.daq_dir, "--daq-dir")
-    from envs.ursim import serve
-
-    return serve(args)
-
-
-def _cmd_run(args) -> int:
-    from mapcal.commands import run_command
-
-    return run_command(args)
-
-
-def _cmd_rehearse(args) -> int:
-    from mapcal.commands import rehearse_command
-
-    return rehearse_command(args)
-
-
-def _cmd_view(args) -> int:
-    from mapcal.recording import view_command
-
-    return view_command(args)
-
-
-def _cmd_report(args) -> int:
-    from mapcal.commands import report_command
-
-    return report_command(args)
-
-
-def _cmd_export(args) -> int:
-    from mapcal.export import export_command
-
-    return export_command(args)
+    return run
 
 
 def _add_igtl_options(p) -> None:
-    """--igtl [PORT] / --igtl-host for the commands that run the protocol (mapcal.igtl)."""
+    """--igtl [PORT] / --igtl-host for the commands that run the protocol (mapcal.outputs.igtl)."""
     p.add_argument("--igtl", nargs="?", const="", default=None, metavar="PORT",
                    help="stream the probe and image poses over OpenIGTLink while the run goes (a server on "
                         "127.0.0.1:PORT, default igtl.port = 18944; connect Slicer's OpenIGTLinkIF as a client)")
@@ -119,15 +97,17 @@ def _add_igtl_options(p) -> None:
 def _add_live_options(p) -> None:
     """--spawn / --connect / --no-recording for the commands that run the protocol."""
     p.add_argument("--spawn", action="store_true", default=None,
-                   help="also start a rerun viewer (127.0.0.1:9876) and stream the run to it live")
-    p.add_argument("--connect", nargs="?", const="127.0.0.1:9876", default=None, metavar="ADDR",
+                   help=f"also start a rerun viewer ({DEFAULT_VIEWER}) and stream the run to it live")
+    p.add_argument("--connect", nargs="?", const=DEFAULT_VIEWER, default=None, metavar="ADDR",
                    help="also stream the run live to a rerun viewer at ADDR (HOST:PORT or rerun+http://HOST:PORT/proxy; "
-                        "default 127.0.0.1:9876)")
+                        f"default {DEFAULT_VIEWER})")
     p.add_argument("--no-recording", action="store_true", help="write no rerun recording (run.rrd)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="mapcal", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="mapcal", description=DESCRIPTION, epilog=EXAMPLES,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"mapcal {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("rehearse", help="the 125-pose protocol in simulation, then calibration and report")
@@ -139,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_live_options(p)
     _add_igtl_options(p)
-    p.set_defaults(func=_cmd_rehearse)
+    p.set_defaults(func=_cmd("run", "rehearse_command"))
 
     p = sub.add_parser("run", help="the protocol on the backends the config names (simulated or physical arm)")
     p.add_argument("--config", help="TOML config (configs/sim.toml, configs/ur5.toml, ...)")
@@ -151,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_live_options(p)
     _add_igtl_options(p)
-    p.set_defaults(func=_cmd_run)
+    p.set_defaults(func=_cmd("run", "run_command"))
 
     p = sub.add_parser("calibrate", help="calibration X (image_to_tcp) from a run or an observations table")
     p.add_argument("run_dir", nargs="?", help="a run directory (its observations.csv is used)")
@@ -159,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", help="estimator (default: the most accurate, 'ml'); 'list' prints them all")
     p.add_argument("--out", help="calibration JSON to write (default: print to stdout)")
     p.add_argument("--config", help="TOML config with a [calibration] section (noise model, robust loss)")
-    p.set_defaults(func=_cmd_calibrate)
+    p.set_defaults(func=_cmd("calibrate", "calibrate_command"))
 
     p = sub.add_parser("ursim", help="a virtual UR controller on loopback (RTDE, dashboard, script ports), backed by the simulated arm")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1, loopback only)")
@@ -171,13 +151,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fault", action="append", default=[], metavar="KIND@N",
                    help="inject a fault halfway through the N-th motion (1-based); KIND: protective_stop, "
                         "emergency_stop, drop_connection (refuses reconnects for 1 s), restart; repeatable")
-    p.set_defaults(func=_cmd_ursim)
+    p.set_defaults(func=_cmd("ursim", "ursim_command"))
 
     p = sub.add_parser("segment", help="active-point positions from channel data (NPZ)")
     p.add_argument("npz", help="channel data file (see README, 'Channel data')")
     p.add_argument("--out", help="CSV to write (default: stdout)")
     p.add_argument("--config", help="TOML config with segmentation settings")
-    p.set_defaults(func=_cmd_segment)
+    p.set_defaults(func=_cmd("segment", "segment_command"))
 
     p = sub.add_parser("study", help="the paper's simulation study (Figs 7-8, a Table 1 analogue) with mapcal's estimators "
                        "and the Cramér-Rao bound on the same data")
@@ -193,16 +173,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="discard a study with other settings in --out")
     p.add_argument("--config", help="TOML config with a [study] section (default: configs/sim.toml)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_study)
+    p.set_defaults(func=_cmd("study", "study_command"))
 
     p = sub.add_parser("view", help="open a run's rerun recording (run.rrd and any resumed sessions) in the viewer")
     p.add_argument("run_dir", help="a run directory")
     p.add_argument("--print", action="store_true", help="print the viewer command instead of running it")
-    p.set_defaults(func=_cmd_view)
+    p.set_defaults(func=_cmd("view", "view_command"))
 
     p = sub.add_parser("report", help="calibrate and evaluate a run again and rewrite its report.html")
     p.add_argument("run_dir", help="a run directory")
-    p.set_defaults(func=_cmd_report)
+    p.set_defaults(func=_cmd("report", "report_command"))
 
     p = sub.add_parser("export", help="the calibration for PLUS, 3D Slicer or scripts; a run as a PLUS sequence file")
     p.add_argument("source", help="a calibration file (mapcal.calibration/1) or a run directory (its calibration.json)")
@@ -222,7 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-frame", default="mapcal", help="slicer/json: mapcal (image mm, default) or plus "
                    "(PLUS's image pixels)")
     p.add_argument("--config", help="TOML config whose probe and acquisition set the default image geometry")
-    p.set_defaults(func=_cmd_export)
+    p.set_defaults(func=_cmd("export", "export_command"))
     return parser
 
 
@@ -248,20 +228,13 @@ def main(argv: list[str] | None = None) -> int:
         _stop_on_signals()
     try:
         return int(args.func(args) or 0)
-    except InputError as exc:
+    except MapcalError as exc:  # InputError, RigStopped (the rig stopped the run: connection, protective stop, data)
         print(f"error: {plain_numbers(str(exc))}", file=sys.stderr)
         return 2
     except OSError as exc:
         if exc.filename is None:  # not a file-system error (sockets...): a bug or a crash, reported in full
             raise
         print(f"error: {exc.strerror or exc}: {exc.filename!s}", file=sys.stderr)  # e.g. a full disk
-        return 2
-    except RuntimeError as exc:
-        from mapcal.hardware import RigStopped  # the rig stopped the run (no connection, protective stop, no data)
-
-        if not isinstance(exc, RigStopped):
-            raise
-        print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
         name = str(exc.args[0]) if exc.args else "Ctrl-C"

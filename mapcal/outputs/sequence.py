@@ -12,7 +12,6 @@ file keeps (``sequence.thumbnails``) or which is made from its channel data (``b
 
 from __future__ import annotations
 
-import sys
 import zlib
 from pathlib import Path
 
@@ -20,7 +19,7 @@ import numpy as np
 
 from mapcal.calibration.geometry import pose_to_transform
 from mapcal.errors import InputError
-from mapcal.export import check_orientation, pixel_to_image_mm, read_calibration, thumbnail_geometry
+from mapcal.outputs.export import check_orientation, pixel_to_image_mm, read_calibration, thumbnail_geometry
 from mapcal.fileio import atomic_write_bytes
 
 MIN_FRAME_STEP_S = 0.002  # Slicer keys frames by their time stamp to 3 decimals
@@ -29,9 +28,9 @@ MIN_FRAME_STEP_S = 0.002  # Slicer keys frames by their time stamp to 3 decimals
 def thumbnail(rf: np.ndarray, decimation: int, range_db: float) -> np.ndarray:
     """(ceil(n_samples / decimation), n_elements) uint8 image of one array's channel data ``rf`` (n_elements,
     n_samples): column i = element i, row j = the maximum of |rf| over samples [j·d, (j+1)·d), in dB below full
-    scale (``range_db`` below is black; mapcal.recording.envelope_image). Rows run with range, columns with the
+    scale (``range_db`` below is black; mapcal.outputs.recording.envelope_image). Rows run with range, columns with the
     lateral position, so the element's arrival curve has its apex at its lateral position and range."""
-    from mapcal.recording import envelope_image
+    from mapcal.outputs.recording import envelope_image
 
     return np.ascontiguousarray(envelope_image(rf, decimation, range_db).T)
 
@@ -93,7 +92,7 @@ def write_sequence_mha(path, images: np.ndarray, frame_fields: list[list[tuple[s
 
 def run_frames(run, config, orientation: str = "MF"):
     """The sequence of a run directory: (images (n, H, W) uint8 MF-oriented, frame fields, number of frames with
-    an image). ``orientation`` as in mapcal.export.pixel_to_image_mm: the thumbnails are flipped to PLUS's MF
+    an image). ``orientation`` as in mapcal.outputs.export.pixel_to_image_mm: the thumbnails are flipped to PLUS's MF
     image and ImageToProbe follows."""
     geometry = thumbnail_geometry(config)
     code = check_orientation(orientation)
@@ -139,35 +138,3 @@ def write_run_sequence(run, config, path=None, *, orientation: str = "MF") -> di
     size = write_sequence_mha(path, images, fields, compress=config.sequence.compress)
     calibrated = any(name == "ImageToProbeTransform" for name, _ in fields[0])
     return {"path": path, "n_frames": len(fields), "n_images": n_images, "calibrated": calibrated, "bytes": size}
-
-
-def sequence_command(args, orientation: str) -> int:
-    """``mapcal export RUN_DIR --format plus-sequence [--out F.mha] [--orientation XY]``."""
-    from mapcal.config import config_from_dict
-    from mapcal.dataset import RunDirectory
-
-    for name in ("pixel_spacing_mm", "image_size", "image_origin_mm", "config"):
-        if getattr(args, name, None) is not None:
-            raise InputError(f"--{name.replace('_', '-')} does not apply to --format plus-sequence: its frames are the "
-                             "run's thumbnails, whose geometry the run's config fixes")
-    if args.out and not str(args.out).lower().endswith(".mha"):
-        raise InputError("--format plus-sequence writes a .mha file (PLUS sequence metafile); give --out NAME.mha")
-    source = Path(args.source)
-    if not source.is_dir():
-        raise InputError(f"--format plus-sequence needs a run directory, and {str(source)!r} is "
-                         f"{'a file' if source.exists() else 'missing'}")
-    run = RunDirectory.open(source)
-    out = args.out
-    if out and Path(out).resolve() == (run.path / "run.mha").resolve():
-        out = None  # the run's own run.mha, the default
-    if out:
-        from mapcal.fileio import output_file
-
-        output_file(out)
-    config = config_from_dict(run.config_json, f"{source}/config.json")
-    if out is None:
-        run.lock()  # RUN_DIR/run.mha is the run's own file: not while another process writes the run
-    info = write_run_sequence(run, config, out, orientation=orientation)
-    print(f"wrote {info['path']}: {info['n_frames']} frames ({info['n_images']} with an image), "
-          f"{'with' if info['calibrated'] else 'without'} the calibration, {info['bytes'] / 1e6:.1f} MB", file=sys.stderr)
-    return 0

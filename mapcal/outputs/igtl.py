@@ -122,8 +122,8 @@ class _Server(socketserver.ThreadingTCPServer):
 
 class IgtlStreamer:
     """Sends a run's poses (and thumbnails) to OpenIGTLink clients; called at the protocol's edges like the
-    rerun recorder (mapcal.fanout). ``image_to_tcp`` (4, 4, mm) is the CAD X; ``pixel_to_image`` (4, 4) maps
-    thumbnail pixels to image mm (mapcal.export.thumbnail_geometry)."""
+    rerun recorder (mapcal.outputs.fanout). ``image_to_tcp`` (4, 4, mm) is the CAD X; ``pixel_to_image`` (4, 4) maps
+    thumbnail pixels to image mm (mapcal.outputs.export.thumbnail_geometry)."""
 
     enabled = True
     path = None
@@ -169,7 +169,7 @@ class IgtlStreamer:
     def _thumbnail(self, data):
         if not self.send_image or data is None:
             return None
-        from mapcal.sequence import thumbnail
+        from mapcal.outputs.sequence import thumbnail
 
         return thumbnail(data.rf[0], self.sequence_cfg.decimation, self.sequence_cfg.range_db)
 
@@ -223,8 +223,8 @@ def open_streamer(config, port_arg=None, host_arg=None):
         if host_arg is not None:
             raise InputError("--igtl-host names the address of the OpenIGTLink stream: give --igtl [PORT] too")
         return NullStreamer()
-    from mapcal.export import pixel_to_image_mm, thumbnail_geometry
-    from mapcal.protocol import cad_image_to_tcp_mm
+    from mapcal.outputs.export import pixel_to_image_mm, thumbnail_geometry
+    from mapcal.probe import cad_image_to_tcp_mm
 
     port = _port(port_arg) or cfg.port
     host = host_arg if host_arg is not None else cfg.host

@@ -1,10 +1,10 @@
-"""The ur_rtde client in a child process of its own, driven by :class:`mapcal.hardware.RtdeArm`.
+"""The ur_rtde client in a child process of its own, driven by :class:`mapcal.protocol.hardware.RtdeArm`.
 
 ur_rtde can block for good (a ``moveL`` whose connection drops while the command is sent) or abort the
 interpreter (an uncaught ``boost::system::system_error`` when the controller closes the connection). Here it can
 take only this process down: the parent never calls ur_rtde, it sends requests and waits with deadlines.
 
-Started as ``python -m mapcal.rtde_worker FD HOST PARENT_PID`` (not through ``multiprocessing``, which would
+Started as ``python -m mapcal.protocol.rtde_worker FD HOST PARENT_PID`` (not through ``multiprocessing``, which would
 import the user's main script again); FD is one end of a socket pair, framed as a
 ``multiprocessing.connection.Connection``, one JSON object per message (``send_bytes``; no pickle):
 request ``{"id": N, "op": OP, ...}``, reply ``{"id": N, "ok": VALUE}`` or ``{"id": N, "error": KIND, "message":

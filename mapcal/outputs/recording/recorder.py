@@ -1,26 +1,9 @@
-"""The run's rerun recording: the 3-D rig, both arrays' channel data with the detected arrivals, the midplane
-search and the calibration, in ``run.rrd`` of the run directory (docs/run-directory.md), optionally streamed
-live to a viewer.
-
-The protocol calls a :class:`Recorder` at its edges (``log_midplane_sample``, ``log_plan``,
-``log_acquisition``); evaluation code calls ``log_calibration`` and, in simulation only, ``log_truth``.
-:class:`NullRecorder` does nothing. Each recorder owns an explicit ``rr.RecordingStream``, never the global one.
-
-Frames and units: ``world`` is the robot's Base frame in metres (rig links, TCP, plan, phantom);
-``world/tcp/image`` is the image frame in millimetres (a Transform3D with scale 1e-3, placed by X =
-``image_to_tcp``: the CAD X during the run, the calibrated X once calibrated). A channel-data image has one row
-per element and one column per ``recording.decimation`` samples (the maximum of |rf| over the block, in dB
-below full scale); arrivals are drawn on it in the same pixel coordinates.
-
-Timelines: ``acquisition`` (sequence: plan index), ``midplane_sample`` (sequence over every midplane search),
-``robot_time`` (simulated seconds, or the real arm's wall-clock timestamp).
-"""
+"""The recorders: :class:`NullRecorder` (records nothing), :class:`Recorder` (one rerun segment of a run,
+optionally streamed live) and ``open_recorder``."""
 
 from __future__ import annotations
 
-import os
 import re
-import shutil
 import sys
 import time
 import uuid
@@ -30,395 +13,17 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mapcal.calibration.geometry import pose_to_transform
-from mapcal.errors import InputError
+from mapcal.config import grpc_url
+
+from .images import _image_transform, _rgba, arrival_samples, envelope_image, image_overlays
+from .links import DhLinks
+from .viewer import check_live_options, next_segment, segment_files, spawn_viewer
 
 APPLICATION_ID = "mapcal"
 ACQUISITION = "acquisition"
 MIDPLANE = "midplane_sample"
 ROBOT_TIME = "robot_time"
-DEFAULT_VIEWER = "127.0.0.1:9876"
-_SEGMENT = re.compile(r"^run(?:-resume-(\d+))?\.rrd$")
 _ARRAYS = ("linear", "convex")
-
-
-# ------------------------------------------------------------------------------------------ files, addresses
-def segment_files(run_dir) -> list[Path]:
-    """The run's recording files in session order: run.rrd, run-resume-1.rrd, run-resume-2.rrd, ..."""
-    found = []
-    for p in Path(run_dir).iterdir():
-        m = _SEGMENT.match(p.name)
-        if m and p.is_file():
-            found.append((int(m.group(1) or 0), p))
-    return [p for _, p in sorted(found)]
-
-
-def next_segment(run_dir) -> Path:
-    """The file the next session writes: run.rrd for the first, else run-resume-N.rrd (N one past the last)."""
-    files = segment_files(run_dir)
-    if not files:
-        return Path(run_dir) / "run.rrd"
-    last = _SEGMENT.match(files[-1].name).group(1)
-    return Path(run_dir) / f"run-resume-{int(last or 0) + 1}.rrd"
-
-
-_HOST = r"(?P<host>[^/:\s]+|\[[0-9a-fA-F:]+\])"
-
-
-def grpc_url(address: str) -> str:
-    """A viewer's gRPC URL from ``HOST:PORT``, ``PORT`` (on 127.0.0.1) or a ``rerun[+http|+https]://HOST:PORT/proxy``
-    URL; ValueError (one line) otherwise."""
-    text = str(address).strip()
-    m = (re.fullmatch(rf"rerun(?:\+https?)?://{_HOST}:(?P<port>\d{{1,5}})/proxy", text)
-         or re.fullmatch(rf"(?:{_HOST}:)?(?P<port>\d{{1,5}})", text))
-    if m is None or not 0 < int(m["port"]) < 65536:
-        raise ValueError(f"{address!r} is not a viewer address; give HOST:PORT (e.g. {DEFAULT_VIEWER}) or "
-                         "rerun+http://HOST:PORT/proxy")
-    return text if text.startswith("rerun") else f"rerun+http://{m['host'] or '127.0.0.1'}:{m['port']}/proxy"
-
-
-def viewer_executable() -> str | None:
-    """Path of the rerun viewer binary that ships with rerun-sdk (or one on PATH), or None."""
-    try:
-        import rerun_cli
-
-        exe = Path(rerun_cli.__file__).parent / ("rerun.exe" if os.name == "nt" else "rerun")
-        if exe.is_file():
-            return str(exe)
-    except ImportError:
-        pass
-    return shutil.which("rerun")
-
-
-def has_display() -> bool:
-    """Whether a native viewer window can open here (Linux needs X11 or Wayland)."""
-    if sys.platform.startswith("linux"):
-        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-    return True
-
-
-def viewer_command(files, *, port: int | None = None) -> list[str]:
-    """The command that opens a native viewer on ``files`` (its own server bound to 127.0.0.1). InputError
-    when there is no viewer binary."""
-    exe = viewer_executable()
-    if exe is None:
-        raise InputError("no rerun viewer found (the `rerun` binary ships with rerun-sdk: pip install rerun-sdk)")
-    cmd = [exe, "--bind", "127.0.0.1"]
-    if port is not None:
-        cmd += ["--port", str(port)]
-    return cmd + [str(f) for f in files]
-
-
-def require_display(what: str) -> None:
-    if not has_display():
-        raise InputError(f"{what} needs a display, and there is none here (DISPLAY and WAYLAND_DISPLAY are unset); "
-                         "open the run's .rrd files on a machine with one (mapcal view RUN_DIR), or stream to a "
-                         "viewer there with --connect HOST:PORT")
-
-
-def _host_port(url: str) -> tuple[str, int]:
-    host, port = re.fullmatch(r"rerun(?:\+https?)?://(.+):(\d+)/proxy", url).groups()
-    return host.strip("[]"), int(port)
-
-
-def listening(host: str, port: int, timeout_s: float = 0.5) -> bool:
-    """Whether something accepts TCP connections at host:port."""
-    import socket
-
-    try:
-        with socket.create_connection((host, port), timeout=timeout_s):
-            return True
-    except OSError:
-        return False
-
-
-def check_live_options(config, spawn: bool | None, connect: str | None) -> None:
-    """InputError for live-viewer options that cannot work: --spawn without a display, a bad --connect address
-    or no viewer listening there, either with the recording switched off."""
-    spawn = config.recording.spawn if spawn is None else spawn
-    connect = config.recording.connect if connect is None else connect
-    if (spawn or connect) and not config.recording.enabled:
-        raise InputError("--spawn/--connect stream the recording, but it is switched off (recording.enabled = false "
-                         "or --no-recording)")
-    if connect:
-        try:
-            host, port = _host_port(grpc_url(connect))
-        except ValueError as exc:
-            raise InputError(f"--connect: {exc}") from None
-        if not listening(host, port):
-            raise InputError(f"--connect: no rerun viewer listens at {host}:{port}; start one there (rerun --bind "
-                             f"127.0.0.1 --port {port}) or leave out --connect")
-    if spawn and not listening("127.0.0.1", 9876):
-        require_display("--spawn")
-
-
-def view_command(args) -> int:
-    """``mapcal view RUN_DIR``: open every recording of a run in one native viewer (``--print``: print the
-    command instead)."""
-    run_dir = Path(args.run_dir)
-    if not run_dir.is_dir():
-        raise InputError(f"run directory {str(run_dir)!r} does not exist" if not run_dir.exists()
-                         else f"{str(run_dir)!r} is not a directory; give the run directory")
-    files = segment_files(run_dir)
-    if not files:
-        raise InputError(f"{str(run_dir)!r} has no rerun recording (run.rrd): it was run with "
-                         "recording.enabled = false, is not a run directory, or was made by an older mapcal")
-    cmd = viewer_command(files)
-    if args.print:
-        import shlex
-
-        print(shlex.join(cmd))
-        return 0
-    require_display("mapcal view")
-    import subprocess
-
-    return subprocess.call(cmd)
-
-
-# ------------------------------------------------------------------------------------------------ helpers
-def _wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
-    return np.roll(np.asarray(q, float), -1, axis=-1)
-
-
-def _transform(xmat, xpos) -> np.ndarray:
-    """4x4 from MuJoCo's flattened rotation matrix (9,) and position (3,)."""
-    T = np.eye(4)
-    T[:3, :3] = np.asarray(xmat).reshape(3, 3)
-    T[:3, 3] = xpos
-    return T
-
-
-def _rgba(c) -> np.ndarray:
-    return (np.clip(np.asarray(c, float), 0, 1) * 255).round().astype(np.uint8)
-
-
-def envelope_image(rf: np.ndarray, decimation: int, range_db: float) -> np.ndarray:
-    """(n_elements, ceil(n_samples / decimation)) uint8 of one array's channel data: the maximum of |rf| over
-    each block of ``decimation`` samples, in dB below full scale (int16: 32767; float: the data's peak),
-    ``range_db`` below it black."""
-    rf = np.asarray(rf)
-    n_el, n_s = rf.shape
-    pad = (-n_s) % decimation
-    if rf.dtype == np.int16:
-        key = (rf.shape, decimation)
-        if key not in _SCRATCH:  # reused work arrays: this runs for every acquisition of both arrays
-            _SCRATCH[key] = (np.zeros((n_el, n_s + pad), np.int16), np.empty((n_el, (n_s + pad) // decimation), np.uint16))
-        work, block = _SCRATCH[key]
-        np.abs(rf, out=work[:, :n_s])
-        mag = work.view(np.uint16)  # |-32768| wraps to 32768 as uint16
-    else:
-        mag = np.abs(rf.astype(np.float32))
-        if pad:
-            mag = np.concatenate([mag, np.zeros((n_el, pad), mag.dtype)], axis=1)
-        block = np.empty((n_el, mag.shape[1] // decimation), np.float32)
-    np.copyto(block, mag[:, 0::decimation])
-    for k in range(1, decimation):  # strided maxima: much faster than a reduction over a short last axis
-        np.maximum(block, mag[:, k::decimation], out=block)
-    if rf.dtype == np.int16:
-        return _db_table(range_db)[block]
-    full = float(block.max()) or 1.0
-    with np.errstate(divide="ignore"):
-        db = 20 * np.log10(block / full)
-    return (np.clip(1 + db / range_db, 0, 1) * 255).astype(np.uint8)
-
-
-_SCRATCH: dict = {}
-_TABLES: dict[float, np.ndarray] = {}
-
-
-def _db_table(range_db: float) -> np.ndarray:
-    """uint8 grey level of every |int16| value 0..32768 (dB below 32767, ``range_db`` below it black)."""
-    table = _TABLES.get(range_db)
-    if table is None:
-        with np.errstate(divide="ignore"):
-            db = 20 * np.log10(np.arange(65536) / 32767.0)
-        table = (np.clip(1 + db / range_db, 0, 1) * 255).astype(np.uint8)
-        _TABLES[range_db] = table
-    return table
-
-
-def arrival_samples(distance_mm: np.ndarray, sos_m_s: float, t0_s: float, fs_hz: float) -> np.ndarray:
-    """Sample index (float) of each one-way path ``distance_mm`` (any shape): (d / c - t0) fs."""
-    return (np.asarray(distance_mm, float) / (sos_m_s * 1e3) - t0_s) * fs_hz
-
-
-# --------------------------------------------------------------------------------------------- robot links
-_PRIMITIVES = {2: "spheres", 3: "capsules", 5: "cylinders", 6: "boxes", 0: "planes"}
-
-
-class MujocoLinks:
-    """Rig bodies from a MuJoCo state (simulation). Bodies welded together move as one: each weld group (an arm
-    link with whatever is clamped to it, the probe on wrist 3) is one moving frame whose pose (Base, m) is read
-    from ``data``; every body's visual geoms (groups 0-2) are logged once, in its group's frame.
-
-    For the motion between acquisitions, poses at many joint vectors at once come from the physical arm's DH
-    chain (``dh`` with joint offsets ``dtheta``, rad): each group sits at a fixed pose in its joint's DH frame,
-    read from the state once. ``tcp_in_flange`` (4x4, m) places the TCP on the flange site."""
-
-    def __init__(self, model, data, qpos_adr, flange_site: str, tcp_in_flange: np.ndarray, dh, dtheta=None):
-        from envs.kinematics import fk_dh
-
-        self.model, self.data, self.qpos_adr = model, data, np.asarray(qpos_adr)
-        self._fk, self._dh = fk_dh, dh
-        self._dtheta = np.zeros(6) if dtheta is None else np.asarray(dtheta, float)
-        visual = [g for g in range(model.ngeom) if model.geom_group[g] <= 2 and model.geom_type[g] in _PRIMITIVES]
-        self._geoms = visual
-        self.moving = sorted({int(model.body_weldid[model.geom_bodyid[g]]) for g in visual} - {0})
-
-        def name(b: int) -> str:
-            parts = (model.body(b).name or "world").split("/")
-            return "_".join(p for p in (parts[1:] if len(parts) > 1 else parts) if p)  # without the robot prefix
-
-        self.names = {b: name(b) for b in range(model.nbody)}
-        # each moving group's fixed pose in the DH frame of the arm joint that turns it, and the TCP's in frame 6
-        F = self._chain(data.qpos[self.qpos_adr])[0]
-        joint_of = {int(model.jnt_qposadr[j]): j for j in range(model.njnt)}
-        order = {int(joint_of[int(a)]): i for i, a in enumerate(self.qpos_adr)}  # joint id -> arm joint index
-        self._frame, offsets = [], []
-        for b in self.moving:
-            j = order[int(model.body_jntadr[b])]
-            self._frame.append(j + 1)
-            offsets.append(np.linalg.inv(F[j + 1]) @ _transform(data.xmat[b], data.xpos[b]))
-        site = model.site(flange_site).id
-        tcp = _transform(data.site_xmat[site], data.site_xpos[site]) @ np.asarray(tcp_in_flange, float)
-        self._frame.append(6)
-        offsets.append(np.linalg.inv(F[6]) @ tcp)
-        self._offsets = np.array(offsets)
-
-    def _chain(self, q) -> np.ndarray:
-        """DH frames 0..6 of the physical arm, (k, 7, 4, 4), for arm joints q (k, 6) rad."""
-        return self._fk(np.atleast_2d(q) + self._dtheta, self._dh, all_frames=True)
-
-    def geometry(self, rr) -> dict[str, list]:
-        """{entity below world/rig: [(kind, archetype)]}: each body's visual geoms in its weld group's frame
-        (m), under ``<group>/<body>``, or in the world frame under ``<body>`` for what is welded to the world."""
-        m, d = self.model, self.data
-        groups: dict[tuple[str, str], list[int]] = {}
-        for g in self._geoms:
-            body = int(m.geom_bodyid[g])
-            root = int(m.body_weldid[body])
-            key = (self.names[body] if root == 0 else f"{self.names[root]}/{self.names[body]}",
-                   _PRIMITIVES[int(m.geom_type[g])])
-            groups.setdefault(key, []).append(g)
-        out: dict[str, list] = {}
-        for (entity, kind), gs in groups.items():
-            root = int(m.body_weldid[m.geom_bodyid[gs[0]]])
-            R0, p0 = d.xmat[root].reshape(3, 3), d.xpos[root]
-            rot = Rotation.from_matrix(R0.T @ d.geom_xmat[gs].reshape(-1, 3, 3))
-            pos, quat, size = (d.geom_xpos[gs] - p0) @ R0, rot.as_quat(), m.geom_size[gs]
-            rgba = np.array([m.mat_rgba[m.geom_matid[g]] if m.geom_matid[g] >= 0 else m.geom_rgba[g] for g in gs])
-            colors = _rgba(rgba)
-            fill = "transparentfillmajorwireframe" if rgba[:, 3].min() < 0.5 else "solid"
-            if kind == "boxes":
-                arch = rr.Boxes3D(centers=pos, half_sizes=size, quaternions=quat, colors=colors, fill_mode=fill)
-            elif kind == "planes":
-                half = np.column_stack([size[:, 0], size[:, 1], np.full(len(gs), 1e-4)])
-                arch = rr.Boxes3D(centers=pos, half_sizes=half, quaternions=quat, colors=colors, fill_mode="majorwireframe")
-            elif kind == "cylinders":
-                arch = rr.Cylinders3D(centers=pos, radii=size[:, 0], lengths=2 * size[:, 1], quaternions=quat,
-                                      colors=colors, fill_mode=fill)
-            elif kind == "capsules":  # rerun's capsule starts at its origin and runs along +z
-                arch = rr.Capsules3D(translations=pos - rot.apply([0.0, 0.0, 1.0]) * size[:, 1:2], radii=size[:, 0],
-                                     lengths=2 * size[:, 1], quaternions=quat, colors=colors)
-            else:
-                arch = rr.Ellipsoids3D(centers=pos, half_sizes=np.repeat(size[:, :1], 3, axis=1), quaternions=quat,
-                                       colors=colors, fill_mode=fill)
-            out.setdefault(entity, []).append((kind, arch))
-        return out
-
-    def poses(self, q: np.ndarray | None = None) -> tuple[list[str], np.ndarray, np.ndarray]:
-        """Names, positions (n, 3) m and quaternions (n, 4) xyzw, Base frame, of the moving groups, from the
-        live state."""
-        return ([self.names[b] for b in self.moving], self.data.xpos[self.moving].copy(),
-                _wxyz_to_xyzw(self.data.xquat[self.moving]))
-
-    def frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """For arm joints ``q`` (k, 6) rad: positions (k, n + 1, 3) m and quaternions (k, n + 1, 4) xyzw of the
-        moving groups and then the TCP, Base frame."""
-        T = self._chain(q)[:, self._frame] @ self._offsets  # (k, n + 1, 4, 4)
-        quat = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_quat().reshape(T.shape[:2] + (4,))
-        return T[..., :3, 3], quat
-
-    def static_poses(self) -> tuple[list[str], np.ndarray, np.ndarray]:
-        """Entities with a fixed pose: none (what is welded to the world is logged in the world frame)."""
-        return [], np.zeros((0, 3)), np.zeros((0, 4))
-
-
-class DhLinks:
-    """Arm links from joint angles alone (the real arm): DH frames 1..6 by closed-form forward kinematics
-    (envs/kinematics.py), each link a capsule from the previous frame's origin to its own."""
-
-    def __init__(self, robot: str, radius_m: float = 0.035):
-        from envs.kinematics import dh_link_transforms, fk_dh
-
-        self.robot, self.radius_m, self._fk = robot, radius_m, fk_dh
-        links = dh_link_transforms(np.zeros(6), robot)
-        # the previous frame's origin in frame i: constant for a DH link (it does not depend on theta_i)
-        self._tails = [np.linalg.inv(links[i])[:3, 3] for i in range(6)]
-        self.moving = list(range(1, 7))
-        self.names = {i: f"link_{i}" for i in self.moving}
-
-    def geometry(self, rr) -> dict[str, list]:
-        out = {"base": [("cylinders", rr.Cylinders3D(centers=[[0, 0, 0.04]], radii=[0.05], lengths=[0.08],
-                                                     colors=[[130, 140, 150]]))]}
-        for i in self.moving:
-            tail = self._tails[i - 1]
-            length = float(np.linalg.norm(tail))
-            if length < 1e-6:
-                out[self.names[i]] = [("spheres", rr.Ellipsoids3D(centers=[[0, 0, 0]], half_sizes=[[self.radius_m] * 3],
-                                                                 colors=[[160, 170, 180]]))]
-                continue
-            quat = Rotation.align_vectors([tail / length], [[0.0, 0.0, 1.0]])[0].as_quat()
-            out[self.names[i]] = [("capsules", rr.Capsules3D(translations=[[0, 0, 0]], lengths=[length],
-                                                             radii=[self.radius_m], quaternions=[quat],
-                                                             colors=[[160, 170, 180]]))]
-        return out
-
-    def poses(self, q: np.ndarray | None = None) -> tuple[list[str], np.ndarray, np.ndarray]:
-        frames = self._fk(np.asarray(q, float), self.robot, all_frames=True)[..., 1:, :, :]  # (..., 6, 4, 4)
-        quat = Rotation.from_matrix(frames[..., :3, :3].reshape(-1, 3, 3)).as_quat().reshape(frames.shape[:-2] + (4,))
-        return [self.names[i] for i in self.moving], frames[..., :3, 3], quat
-
-    def static_poses(self):
-        return ["base"], np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]])
-
-
-def robot_links(rig, config):
-    """The link source for a rig: the MuJoCo state of a simulated arm, else DH kinematics of the joints."""
-    arm = rig.arm
-    if hasattr(arm, "data") and hasattr(arm, "scene"):
-        from envs.arm import perturbed_dh  # the simulated physical arm's own chain (its DH error included)
-
-        return MujocoLinks(arm.model, arm.data, arm.scene.qpos_adr, arm.scene.flange_site, arm.scene.tcp_in_flange,
-                           perturbed_dh(arm.dh, arm.true_dh_delta), arm.true_dh_delta[:, 0])
-    return DhLinks(config.rig.robot)
-
-
-# ----------------------------------------------------------------------------------------- image geometry
-def image_overlays(config) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Field-of-view outlines (list of (k, 3) strips, mm, image frame) and element centres (n, 3) mm of both
-    arrays: the linear array's image plane (z = 0) to the full sampled depth, the convex array's sector."""
-    from mapcal.medium import speed_of_sound
-    from mapcal.probe import arrays
-
-    acq = config.acquisition
-    depth = (acq.trigger_delay_s + acq.n_samples / acq.fs_hz) * speed_of_sound(config.medium) * 1e3
-    lin, cvx = arrays(config.probe)
-    half = (lin.positions_mm[:, 0].max() - lin.positions_mm[:, 0].min() + lin.element_width_mm) / 2
-    plane = np.array([[-half, 0, 0], [half, 0, 0], [half, depth, 0], [-half, depth, 0], [-half, 0, 0]])
-    c = config.probe.convex
-    phi = np.linspace(-1, 1, 33) * ((c.n_elements - 1) / 2 * c.pitch_mm / c.radius_mm)
-    rot = Rotation.from_rotvec(np.deg2rad(c.rotation_deg)).as_matrix()
-    normals = np.stack([np.zeros_like(phi), np.cos(phi), np.sin(phi)], axis=1) @ rot.T
-    centre = np.asarray(c.centre_mm, float)
-    inner, outer = centre + c.radius_mm * normals, centre + (c.radius_mm + depth) * normals
-    sector = np.concatenate([inner, outer[::-1], inner[:1]])
-    return {"linear": ([plane], lin.positions_mm), "convex": ([sector], cvx.positions_mm)}
-
-
-def _image_transform(rr, image_to_tcp_mm: np.ndarray):
-    """Transform3D of the image frame (mm) in the TCP frame (m): X's rotation, translation in m, scale 1e-3."""
-    X = np.asarray(image_to_tcp_mm, float)
-    return rr.Transform3D(translation=X[:3, 3] * 1e-3, mat3x3=X[:3, :3], scale=1e-3)
 
 
 def blueprint():
@@ -565,7 +170,7 @@ class Recorder:
     def __init__(self, path, config, links, *, recording_id: str, sim_time: bool, live_urls=()):
         import rerun as rr
 
-        from mapcal.protocol import cad_image_to_tcp_mm
+        from mapcal.probe import cad_image_to_tcp_mm
 
         t0 = time.perf_counter()
         self.rr, self.config, self.links, self.path = rr, config, links, Path(path)
@@ -584,7 +189,7 @@ class Recorder:
         self._phantom: dict[int, np.ndarray] = {}
         self._motion_seen = None
         self._closed = False
-        names = self.links.poses(None if isinstance(links, MujocoLinks) else np.zeros(6))[0]
+        names = self.links.poses(None if links.from_state else np.zeros(6))[0]
         self._pose_entities = [f"world/rig/{name}" for name in names] + ["world/tcp"]
         self._log_static()
         self.elapsed_s += time.perf_counter() - t0
@@ -622,7 +227,7 @@ class Recorder:
         for name, p, q in zip(names, pos, quat):
             rec.log(f"world/rig/{name}", rr.Transform3D(translation=p, quaternion=q), static=True)
         rec.log("world/tcp", rr.TransformAxes3D(0.03), static=True)
-        if isinstance(self.links, DhLinks):  # no probe model on the real arm: its shaft, flange to the image
+        if not self.links.from_state:  # no probe model on the real arm: its shaft, flange to the image
             tip = self.cad[:3, 3] * 1e-3
             quat = Rotation.align_vectors([tip / np.linalg.norm(tip)], [[0.0, 0.0, 1.0]])[0].as_quat()
             rec.log("world/tcp/probe", rr.Capsules3D(translations=[[0, 0, 0]], lengths=[np.linalg.norm(tip)],
@@ -663,14 +268,14 @@ class Recorder:
     def _log_state(self, timeline: str, seq: int, t: float, tcp_pose, q) -> None:
         """The links (MuJoCo state, or DH kinematics of the reported joints ``q``) and the reported TCP pose
         (m, rotation vector; converted with the others at send time)."""
-        _, pos, quat = self.links.poses(None if isinstance(self.links, MujocoLinks) else q)
+        _, pos, quat = self.links.poses(None if self.links.from_state else q)
         self._states.setdefault(timeline, []).append((seq, t, pos, quat, np.array(tcp_pose, float)))
 
     def _log_motion(self, arm) -> None:
         """Simulation: the arm's last motion, sampled at ``recording.motion_hz`` of simulated time, on the
         robot_time timeline only (links and TCP from the MuJoCo joints)."""
         mo = getattr(arm, "last_motion", None)
-        if self.cfg.motion_hz <= 0 or mo is None or mo is self._motion_seen or not isinstance(self.links, MujocoLinks):
+        if self.cfg.motion_hz <= 0 or mo is None or mo is self._motion_seen or not self.links.from_state:
             return
         self._motion_seen = mo
         n = int(mo.index)
@@ -814,7 +419,7 @@ class Recorder:
         plane through X), the element's estimate, every acquisition's point reconstructed in Base, the
         per-acquisition residuals as series (mm) and the accuracy/precision scalars (mm)."""
         from mapcal.calibration.metrics import reconstruct_in_base
-        from mapcal.report import summary_markdown
+        from mapcal.outputs.report import summary_markdown
 
         rr, rec = self.rr, self.rec
         self._flush(force=True)
@@ -891,25 +496,6 @@ def open_recorder(run, config, rig, *, spawn: bool | None = None, connect: str |
     run.write_json("recording.json", {"format": "mapcal.recording/1", "application_id": APPLICATION_ID,
                                       "recording_id": recording_id,
                                       "segments": [p.name for p in segment_files(run.path)] + [path.name]})
-    return Recorder(path, config, robot_links(rig, config), recording_id=recording_id,
+    links = rig.links() if getattr(rig, "links", None) else DhLinks(config.rig.robot)  # the rig draws itself
+    return Recorder(path, config, links, recording_id=recording_id,
                     sim_time=hasattr(rig.arm, "sim_time_s"), live_urls=urls)
-
-
-def spawn_viewer(port: int = 9876, timeout_s: float = 10.0) -> str:
-    """Start a native viewer listening on 127.0.0.1:``port`` (unless one already listens there) and return its
-    gRPC URL. InputError when there is no display or no viewer binary."""
-    import subprocess
-
-    url = f"rerun+http://127.0.0.1:{port}/proxy"
-    if listening("127.0.0.1", port):
-        return url
-    require_display("--spawn")
-    cmd = viewer_command([], port=port) + ["--expect-data-soon"]
-    subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                     start_new_session=True)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if listening("127.0.0.1", port, 0.2):
-            return url
-        time.sleep(0.1)
-    raise InputError(f"the rerun viewer did not start listening on 127.0.0.1:{port} within {timeout_s:.0f} s")

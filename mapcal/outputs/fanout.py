@@ -1,5 +1,5 @@
-"""One object for the protocol's side channels: the rerun recorder (mapcal.recording) and the OpenIGTLink
-stream (mapcal.igtl) both take the protocol's edge calls (``log_midplane_sample``, ``log_plan``,
+"""One object for the protocol's side channels: the rerun recorder (mapcal.outputs.recording) and the OpenIGTLink
+stream (mapcal.outputs.igtl) both take the protocol's edge calls (``log_midplane_sample``, ``log_plan``,
 ``log_acquisition``, ``log_recorded``, ``log_calibration``, ``log_truth``, ``close``)."""
 
 from __future__ import annotations

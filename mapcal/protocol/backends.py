@@ -12,7 +12,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from mapcal.channel_data import ChannelData
+from mapcal.acoustics.channel_data import ChannelData
 
 
 @runtime_checkable

@@ -11,7 +11,7 @@ from pathlib import Path
 from mapcal.errors import InputError
 from mapcal.fileio import atomic_write_json
 
-from .runner import build_specs, run_study
+from mapcal.study.runner import build_specs, run_study
 
 SCHEDULER = re.compile(r"^(tcp|tls|inproc|ucx)://[^\s/:]+(:\d{1,5})?$")
 
@@ -60,7 +60,7 @@ def _command_line(args) -> str:
 
 
 def study_command(args) -> int:
-    from mapcal.commands import DEFAULT_SIM_CONFIG
+    from mapcal.cli.run import DEFAULT_SIM_CONFIG
     from mapcal.config import load_config
 
     _check(args)
@@ -98,7 +98,7 @@ def study_command(args) -> int:
         meta["wall_s"] = float(sum(meta["wall_s_sessions"]))
         if wall < 0.05 * meta["wall_s"]:  # this session only re-wrote the outputs: report the one that ran
             meta.update({k: previous[k] for k in ("command", "executor", "load") if k in previous})
-    from .report import write_outputs
+    from mapcal.study.report import write_outputs
 
     written = write_outputs(out, rows, config.study, meta)
     atomic_write_json(out / "run.json", meta)

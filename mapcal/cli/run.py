@@ -1,8 +1,9 @@
-"""The bodies of the ``mapcal calibrate`` and ``mapcal rehearse`` subcommands (side effects live here)."""
+"""``mapcal rehearse`` and ``mapcal run``: a session of the protocol on a rig from the composition root
+(mapcal.cli.rig), then the calibration, the report and the sequence file; ``--geometric``: the fast geometric
+rehearsal."""
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -11,47 +12,10 @@ import numpy as np
 
 from mapcal.config import load_config
 from mapcal.errors import InputError
-from mapcal.fileio import atomic_write_json, atomic_write_text, output_directory, output_file
+from mapcal.fileio import atomic_write_json, atomic_write_text, output_directory
 
 
-def _observations_path(args) -> Path:
-    if args.observations and args.run_dir:
-        raise InputError("give either a run directory or --observations, not both")
-    if args.observations:
-        return Path(args.observations)
-    if args.run_dir:
-        path = Path(args.run_dir) / "observations.csv"
-        if not path.is_file():
-            raise InputError(f"{str(args.run_dir)!r} is not a run directory: it has no observations.csv")
-        return path
-    raise InputError("nothing to calibrate: give a run directory or --observations F.csv")
-
-
-def calibrate_command(args) -> int:
-    from mapcal.calibration.estimators import METHODS, calibrate
-    from mapcal.calibration.observations import read_observations_csv
-
-    if args.method == "list":
-        for name, fn in METHODS.items():
-            print(f"{name:14s} {(fn.__doc__ or '').strip().splitlines()[0] if fn.__doc__ else ''}")
-        print(f"{'bxp[k]':14s} BXp from virtual point k")
-        return 0
-    if args.out:
-        output_file(args.out)
-    cfg = load_config(args.config).calibration
-    obs = read_observations_csv(_observations_path(args))
-    result = calibrate(obs, cfg, args.method)
-    doc = result.to_json()
-    if args.out:
-        atomic_write_json(args.out, doc)
-        print(f"wrote {args.out}: method {result.method}, {result.n_poses} poses, {result.n_acquisitions} "
-              f"acquisitions, residual RMS {result.residual_rms_mm:.3f} mm", file=sys.stderr)
-    else:
-        print(json.dumps(doc, indent=2))
-    return 0
-
-
-DEFAULT_SIM_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sim.toml"  # the repository's copy
+DEFAULT_SIM_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sim.toml"  # the repository's copy
 
 
 def _config_text(path) -> str:
@@ -102,7 +66,7 @@ def _resume_settings(args):
     stored ones: a resumed run continues with the settings it was made with, so a different one is refused
     (nothing is written before this check)."""
     from mapcal.config import config_from_dict
-    from mapcal.dataset import RunDirectory
+    from mapcal.protocol.dataset import RunDirectory
 
     if args.out:
         raise InputError("--out does not go with --resume: a resumed run continues in its own directory")
@@ -143,7 +107,7 @@ def _check_resumable(run, *, lock: bool = True):
 
 def _run(config, config_text, args, *, seed: int, run=None) -> int:
     """A session of the protocol, with the OpenIGTLink stream (--igtl) listening from before anything moves."""
-    from mapcal.igtl import open_streamer
+    from mapcal.outputs.igtl import open_streamer
 
     streamer = open_streamer(config, getattr(args, "igtl", None), getattr(args, "igtl_host", None))
     try:
@@ -153,24 +117,25 @@ def _run(config, config_text, args, *, seed: int, run=None) -> int:
 
 
 def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
-    from mapcal.dataset import RunDirectory
-    from mapcal.evaluation import report_run
-    from mapcal.protocol import execute, make_rig
+    from mapcal.protocol.dataset import RunDirectory
+    from mapcal.protocol.evaluation import report_run
+    from mapcal.cli.rig import make_rig, rig_frames
+    from mapcal.protocol.loop import execute
 
     t0 = time.perf_counter()
     if getattr(args, "no_recording", False):
         config = config.model_copy(update={"recording": config.recording.model_copy(update={"enabled": False})})
-    from mapcal.recording import check_live_options
+    from mapcal.outputs.recording import check_live_options
 
     check_live_options(config, getattr(args, "spawn", None), getattr(args, "connect", None))  # before anything moves
-    from mapcal.hardware import RigStopped
+    from mapcal.protocol.hardware import RigStopped
 
     try:
         rig = make_rig(config, seed)
     except (RigStopped, KeyboardInterrupt) as exc:  # e.g. no controller: a resumed run is kept as it is
         if run is None:
             raise
-        from mapcal.protocol import interrupt_name
+        from mapcal.protocol.loop import interrupt_name
 
         why = f"interrupted by {interrupt_name(exc)}" if isinstance(exc, KeyboardInterrupt) else str(exc)
         raise InputError(f"{why}; the run is unchanged: resume with mapcal run --resume {run.path}") from None
@@ -187,8 +152,8 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
     else:
         recorded, midplane = _check_resumable(run)  # again, now under the lock
         print(f"resuming {run.path}: {len(recorded)} acquisitions already recorded", file=sys.stderr)
-    from mapcal.fanout import FanOut
-    from mapcal.recording import open_recorder
+    from mapcal.outputs.fanout import FanOut
+    from mapcal.outputs.recording import open_recorder
 
     rig.recorder = recorder = FanOut(open_recorder(run, config, rig, spawn=getattr(args, "spawn", None),
                                                    connect=getattr(args, "connect", None)), streamer)
@@ -200,12 +165,12 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
             t_acq = time.perf_counter() - t0
             logged_acq = recorder.elapsed_s
             t_cal = time.perf_counter()
-            summary = report_run(run, config, recorder)
+            summary = report_run(run, config, recorder, rig_frames=rig_frames)
             t_seq = time.perf_counter()
-            sequence = _write_sequence(run, config)
+            sequence = write_sequence(run, config)
             t_seq = time.perf_counter() - t_seq
         except (RigStopped, KeyboardInterrupt) as exc:
-            from mapcal.protocol import interrupt_name
+            from mapcal.protocol.loop import interrupt_name
 
             why = f"interrupted by {interrupt_name(exc)}" if isinstance(exc, KeyboardInterrupt) else str(exc)
             raise InputError(f"{why}; everything recorded is kept: resume with mapcal run --resume {run.path}") from None
@@ -246,11 +211,11 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
     return 0
 
 
-def _write_sequence(run, config):
-    """run.mha (mapcal.sequence) when ``sequence.enabled``; its summary, or None."""
+def write_sequence(run, config):
+    """run.mha (mapcal.outputs.sequence) when ``sequence.enabled``; its summary, or None."""
     if not config.sequence.enabled:
         return None
-    from mapcal.sequence import write_run_sequence
+    from mapcal.outputs.sequence import write_run_sequence
 
     return write_run_sequence(run, config)
 
@@ -259,7 +224,7 @@ def _preflight(config, rig):
     """The plan around the arm's current pose (start at home) with the element where it is expected, checked
     (capture range, reachability, collisions, workspace box) before anything moves; InputError if it fails.
     The run re-plans around the midplane pose it finds."""
-    from mapcal.protocol import plan_run
+    from mapcal.protocol.loop import plan_run
 
     return plan_run(rig, config, rig.arm.get_actual_tcp_pose(), np.asarray(config.midplane.expected_element_image_mm))
 
@@ -282,11 +247,11 @@ def geometric_rehearsal(args) -> int:
     from mapcal.calibration.geometry import transform_error
     from mapcal.calibration.observations import write_observations_csv
     from mapcal.calibration.synthetic import grid_rotations, simulate
-    from mapcal.plan import layout_offsets_mm
+    from mapcal.protocol.plan import layout_offsets_mm
     from scipy.spatial.transform import Rotation
 
     from envs.scene import random_mount_error
-    from mapcal.protocol import cad_image_to_tcp_mm
+    from mapcal.probe import cad_image_to_tcp_mm
 
     sim, proto = config.simulation, config.protocol
     rng = np.random.default_rng(args.seed)
@@ -301,7 +266,7 @@ def geometric_rehearsal(args) -> int:
     )
     result = calibrate(obs, config.calibration)
     elapsed = time.perf_counter() - t0
-    from mapcal.dataset import claim_directory
+    from mapcal.protocol.dataset import claim_directory
 
     lock = claim_directory(out)  # created empty and locked: a concurrent rehearsal into it is refused
     atomic_write_text(out / "config.json", config.model_dump_json(indent=2) + "\n")
@@ -317,20 +282,4 @@ def geometric_rehearsal(args) -> int:
     print(f"X error against truth: {rot_err:.3f} deg, {t_err:.3f} mm   (the CAD pose is off by {cad_rot:.2f} deg, {cad_t:.2f} mm)")
     print(f"run directory: {out}")
     lock.release()
-    return 0
-
-
-def report_command(args) -> int:
-    """``mapcal report RUN_DIR``: calibrate and evaluate a run again and rewrite its report.html (and
-    calibration.json, evaluation.json, residuals.png, which come out the same, and run.mha)."""
-    from mapcal.config import config_from_dict
-    from mapcal.dataset import RunDirectory
-    from mapcal.evaluation import report_run
-
-    run = RunDirectory.open(args.run_dir)
-    config = config_from_dict(run.config_json, f"{args.run_dir}/config.json")
-    run.lock()
-    report_run(run, config)
-    _write_sequence(run, config)
-    print(f"wrote {run.path / 'report.html'}")
     return 0

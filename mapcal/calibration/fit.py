@@ -1,0 +1,292 @@
+"""What every estimator shares: the result type (``CalibrationResult``), the input checks, the joint
+maximum-likelihood fit (``fit_joint``), the observability gate (``_result``) and the per-pose registration
+(``registrable``, ``image_poses``). The estimators themselves and their registry are in estimators.py."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mapcal.config import CalibrationConfig, NoiseModel
+from mapcal.errors import InputError, Unobservable
+
+from .geometry import apply, make_transform
+from .invariants import recover_rolls
+from .model import MeasurementSet, residuals, update
+from .observability import fisher_covariance, inverse_information, require_observable
+from .observations import Observations, check_pure_translations
+from .registration import pose_groups, register_partial, register_points, roll_from_midplane, roll_transform
+
+MIN_POSE_GROUPS = 3
+
+
+@dataclass
+class CalibrationResult:
+    """image_to_tcp (4, 4) mm; element_in_base_mm (3,); covariance (6, 6) of [rotation vector (rad, TCP frame,
+    left perturbation), translation (mm)] or None; residuals_mm (n, 3) per row and slot (NaN where unused)."""
+
+    method: str
+    image_to_tcp: np.ndarray
+    element_in_base_mm: np.ndarray
+    residuals_mm: np.ndarray
+    n_acquisitions: int
+    n_poses: int
+    covariance: np.ndarray | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def residual_rms_mm(self) -> float:
+        return float(np.sqrt(np.nanmean(self.residuals_mm**2)))
+
+    def to_json(self) -> dict:
+        out = {
+            "format": "mapcal.calibration/1",
+            "image_to_tcp": self.image_to_tcp.tolist(),
+            "method": self.method,
+            "n_acquisitions": self.n_acquisitions,
+            "n_poses": self.n_poses,
+            "element_in_base_mm": self.element_in_base_mm.tolist(),
+            "residual_rms_mm": self.residual_rms_mm,
+        }
+        if self.covariance is not None:
+            out["covariance"] = self.covariance.tolist()
+            sd = np.sqrt(np.diag(self.covariance))
+            out["sd_rotation_deg"] = np.degrees(sd[:3]).tolist()
+            out["sd_translation_mm"] = sd[3:].tolist()
+        if self.notes:
+            out["notes"] = self.notes
+        return out
+
+
+# ------------------------------------------------------------------------------------------------ checks
+def check_observations(obs: Observations, cfg: CalibrationConfig) -> None:
+    """Raise InputError for input that no estimator can calibrate from, naming the problem."""
+    check_pure_translations(obs, cfg.pure_translation_tol_deg)
+    n_groups = len(obs.group_ids())
+    if n_groups < MIN_POSE_GROUPS:
+        raise InputError(f"{n_groups} pose group(s); calibration needs at least {MIN_POSE_GROUPS} probe orientations")
+    if obs.is_linear and not obs.full.any():
+        raise InputError(
+            "linear-array table without a midplane row: X's rotation about the array (image x) axis is "
+            "unobservable; add the midplane acquisition (elevation_mm = 0, axial_mm = range_mm)"
+        )
+    groups = pose_groups(obs)
+    rot = Rotation.from_matrix(groups.base_to_tcp[:, :3, :3])
+    rel = (rot[0].inv() * rot).as_rotvec()  # relative rotations, TCP frame of group 0
+    sv = np.linalg.svd(rel, compute_uv=False)
+    if sv[0] < np.radians(0.5):
+        raise InputError(
+            "all pose groups have the same orientation: X's translation is unobservable; rotate the probe "
+            "between pose groups (about at least two axes)"
+        )
+    if sv[1] < 0.02 * sv[0]:
+        axis = np.linalg.svd(rel)[2][0]
+        raise InputError(
+            "degenerate motion: every rotation is about one axis (TCP frame direction "
+            f"[{axis[0]:.2f}, {axis[1]:.2f}, {axis[2]:.2f}]), so X's translation along that axis is unobservable; "
+            "add rotations about a second axis"
+        )
+
+
+# ------------------------------------------------------------------------------------------ joint fit
+def fit_joint(
+    obs: Observations,
+    noise: NoiseModel,
+    image_to_tcp: np.ndarray,
+    element_mm: np.ndarray,
+    *,
+    robust_loss: str = "linear",
+    robust_scale: float = 3.0,
+    fix_x: bool = False,
+    max_iterations: int = 100,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Levenberg-Marquardt on the whitened measurement model (model.py), from the given start.
+
+    Returns X, c, the (9, 9) inverse information of [delta, t_X, c] (from the noise model, scaled by the
+    reduced chi-square) and that chi-square. ``robust_loss`` reweights residuals (IRLS) beyond
+    ``robust_scale`` sigmas; the covariance is then the M-estimator sandwich with the weights the fit converged
+    to (an outlier counts as much as its weight) and the chi-square is weighted by them. ``fix_x`` fits only c.
+    A direction the data leave free gets a huge variance (observability.inverse_information), which the
+    estimators' observability gate refuses.
+    """
+    ms = MeasurementSet.from_observations(obs, noise)
+    free = slice(6, 9) if fix_x else slice(0, 9)
+    x, c = image_to_tcp.copy(), np.asarray(element_mm, dtype=float).copy()
+
+    def weights(res):
+        if robust_loss == "linear":
+            return np.ones_like(res)
+        z = np.abs(res) / robust_scale
+        if robust_loss == "huber":
+            return np.where(z <= 1, 1.0, 1.0 / np.maximum(z, 1e-12))
+        if robust_loss == "soft_l1":
+            return 1.0 / np.sqrt(1 + z**2)
+        if robust_loss == "cauchy":
+            return 1.0 / (1 + z**2)
+        raise ValueError(f"unknown robust loss {robust_loss!r}")
+
+    def robust_cost(res):
+        z2 = (res / robust_scale) ** 2
+        rho = {
+            "linear": z2,
+            "huber": np.where(z2 <= 1, z2, 2 * np.sqrt(z2) - 1),
+            "soft_l1": 2 * (np.sqrt(1 + z2) - 1),
+            "cauchy": np.log1p(z2),
+        }[robust_loss]
+        return float(rho.sum())
+
+    lam = 1e-6
+    res, jac = residuals(ms, x, c, jacobian=True)
+    cost = robust_cost(res)
+    for _ in range(max_iterations):
+        w = np.sqrt(weights(res))
+        j = (jac * w[..., None]).reshape(-1, 9)[:, free]
+        r = (res * w).ravel()
+        h, g = j.T @ j, j.T @ r
+        damp = lam * np.diag(np.maximum(np.diag(h), 1e-12))
+        try:
+            delta = -np.linalg.solve(h + damp, g)
+        except np.linalg.LinAlgError:
+            raise InputError("the calibration is unobservable from this pose set (singular normal equations)") from None
+        step = np.zeros(9)
+        step[free] = delta
+        x_new, c_new = update(x, c, step)
+        res_new, jac_new = residuals(ms, x_new, c_new, jacobian=True)
+        cost_new = robust_cost(res_new)
+        if cost_new <= cost:
+            x, c, res, jac = x_new, c_new, res_new, jac_new
+            converged = cost - cost_new <= 1e-12 * max(cost, 1e-30) or np.abs(step).max() < 1e-12
+            cost = cost_new
+            lam = max(lam * 0.2, 1e-12)
+            if converged:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e12:
+                break
+    w = np.where(ms.weight > 0, weights(res), 0.0).ravel()  # the weights the fit converged to (1: linear loss)
+    j = jac.reshape(-1, 9)[:, free]
+    n_used = int((ms.weight > 0).sum())
+    chi2 = float((w * res.ravel() ** 2).sum() / max(float(w.sum()) - j.shape[1], 1.0))
+    cov = np.zeros((9, 9))
+    h_inv = inverse_information((j * w[:, None]).T @ j)[0]
+    if robust_loss == "linear":
+        cov[free, free] = h_inv * max(chi2, 1e-300)
+    else:  # M-estimator sandwich: H^-1 (sum (w r)^2 J^T J) H^-1, H = J^T W J; outliers count by their weight
+        meat = (j * ((w * res.ravel()) ** 2)[:, None]).T @ j
+        cov[free, free] = h_inv @ meat @ h_inv * n_used / max(n_used - j.shape[1], 1)
+    return x, c, cov, chi2
+
+
+def unwhitened_residuals(obs: Observations, noise: NoiseModel, x, c) -> np.ndarray:
+    """Residuals (n, 3) in mm (model minus measurement), NaN in unused slots."""
+    ms = MeasurementSet.from_observations(obs, noise)
+    res, _ = residuals(ms, x, c)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(ms.weight > 0, res / ms.weight, np.nan)
+
+
+def fit_element(obs: Observations, noise: NoiseModel, image_to_tcp: np.ndarray) -> np.ndarray:
+    """The element position (Base, mm) that best fits the rows given X (linear start, then the model)."""
+    b = obs.base_to_tcp_mm
+    full = obs.full
+    p = np.where(full[:, None], obs.image_mm, np.column_stack([obs.image_mm[:, 0], obs.range_mm, np.zeros(len(obs))]))
+    start = apply(b @ image_to_tcp, p).mean(axis=0)
+    _, c, _, _ = fit_joint(obs, noise, image_to_tcp, start, fix_x=True)
+    return c
+
+
+def _departure(rows: Observations, cfg: CalibrationConfig, x: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(6,) [rotation vector (rad, TCP frame), translation (mm)] of X relative to the joint ML fit of ``rows``
+    started at X itself (what those rows say X is; zero if that fit fails)."""
+    try:
+        best, _, _, _ = fit_joint(rows, cfg.noise, x, c, robust_loss=cfg.robust_loss, robust_scale=cfg.robust_scale)
+    except InputError:
+        return np.zeros(6)
+    return np.concatenate([Rotation.from_matrix(x[:3, :3] @ best[:3, :3].T).as_rotvec(), x[:3, 3] - best[:3, 3]])
+
+
+def _result(method, obs, cfg, x, c=None, cov=None, notes=(), *, used=None, why=""):
+    """The result of an estimator, or Unobservable when the predicted SD of X is above the configured limit.
+
+    ``cov`` (6, 6) is the estimator's own covariance of X. Without one (an estimator that is not efficient) the
+    prediction is its mean squared error to first order: the Fisher bound of the rows it used (``used``, default
+    all of ``obs``; observability.fisher_covariance) plus ``d d^T``, d its departure from the joint ML fit of those
+    rows started at its own X (what the data say X is). ``why`` is the refusal's hint."""
+    c = fit_element(obs, cfg.noise, x) if c is None else c
+    if cov is None:
+        rows = obs if used is None else used
+        d = _departure(rows, cfg, x, c)
+        cov = fisher_covariance(rows, cfg.noise, x, c) + np.outer(d, d)
+        rot_deg, t_mm = np.degrees(np.linalg.norm(d[:3])), float(np.linalg.norm(d[3:]))
+        notes = [*notes, "covariance: Cramér-Rao bound of the rows this estimator uses (scaled by their reduced "
+                 f"chi-square at its X) plus its departure from their joint fit ({rot_deg:.3g}°, {t_mm:.3g} mm)"]
+        why = why or f"its X is {rot_deg:.2g}° and {t_mm:.2g} mm from the joint fit of the rows it uses (ml)"
+    require_observable(cov, cfg, method, why)
+    return CalibrationResult(
+        method, x, c, unwhitened_residuals(obs, cfg.noise, x, c), len(obs), len(obs.group_ids()), cov, list(notes)
+    )
+
+
+# ----------------------------------------------------------------------------------- pose recovery
+def registrable(obs: Observations) -> Observations:
+    """The pose groups that per-pose registration can use: at least 3 rows with non-collinear phantom points
+    (bi-plane) or 4 with non-coplanar ones (linear array or mixed). Groups where acquisitions found no
+    element are dropped here; the joint ML fit uses every row regardless. InputError if fewer than 3 remain."""
+    g = pose_groups(obs)
+    centred = np.where(g.mask[..., None], g.phantom_mm - g.phantom_mm.sum(1, keepdims=True) / g.mask.sum(1)[:, None, None], 0.0)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    sv = np.pad(sv, ((0, 0), (0, 3 - sv.shape[1])))  # groups of 1 or 2 points: the missing values are 0
+    count = g.mask.sum(axis=1)
+    if obs.is_linear:
+        ok = (count >= 4) & (sv[:, 2] > 1e-3 * np.maximum(sv[:, 0], 1e-12))
+    else:
+        ok = (count >= 3) & (sv[:, 1] > 1e-3 * np.maximum(sv[:, 0], 1e-12))
+    keep = g.ids[ok]
+    sub = obs.select_poses(keep)
+    if len(keep) < MIN_POSE_GROUPS or (sub.is_linear and not sub.full.any()):
+        raise InputError(
+            f"only {len(keep)} of {len(g.ids)} pose groups have enough acquisitions for per-pose registration "
+            f"(3 non-collinear bi-plane or 4 non-coplanar linear-array points, one group with a 3-D row); "
+            "use the joint fit (--method ml), which needs no per-pose registration"
+        )
+    return sub
+
+
+def image_poses(obs: Observations, cfg: CalibrationConfig, pairing: str = "star"):
+    """Full image poses per pose group: (groups, image_to_phantom (G, 4, 4) mm).
+
+    Bi-plane: Arun registration of each group. Linear array (or mixed): partial registration, the roll of the
+    midplane group from its midplane rows (``_midplane_roll``), every other roll from screw invariants
+    (``pairing`` "star" or the paper's "chain"). Only the ``registrable`` groups are used.
+    """
+    obs = registrable(obs)
+    g = pose_groups(obs)
+    weights = g.mask.astype(float)
+    if not obs.is_linear:
+        return g, register_points(g.take(obs.image_mm), g.phantom_mm, weights, ids=g.ids)
+    partial, _ = register_partial(
+        g.take(obs.image_mm[:, 0]), g.take(obs.range_mm), g.phantom_mm, weights,
+        sigma_lateral_mm=cfg.noise.lateral_mm, sigma_range_mm=cfg.noise.range_mm, ids=g.ids,
+    )
+    ref, ref_roll = _midplane_roll(obs, g, partial)
+    rolls = recover_rolls(partial, g.base_to_tcp, ref, ref_roll, pairing=pairing)
+    return g, partial @ roll_transform(rolls)
+
+
+def _midplane_roll(obs: Observations, g, partial: np.ndarray) -> tuple[int, float]:
+    """The reference group and the roll (rad) its 3-D rows give its partial pose (paper eq. 23): the group with
+    the most midplane rows; without a midplane row among ``g``'s groups (a mixed table, whose midplane group has
+    too few rows to register), the first group with a bi-plane row."""
+    rows = obs.midplane if obs.midplane.any() else obs.full
+    mid = g.take(rows.astype(float), fill=0.0) > 0
+    ref = int(np.argmax(mid.sum(axis=1))) if obs.midplane.any() else int(np.flatnonzero(mid.any(axis=1))[0])
+    k = np.flatnonzero(mid[ref])
+    roll = roll_from_midplane(np.repeat(partial[ref][None], len(k), 0), g.take(obs.image_mm)[ref, k], g.phantom_mm[ref, k])
+    return ref, float(np.angle(np.exp(1j * roll).mean()))
+
+
+# -------------------------------------------------------------------------------------------- methods

@@ -1,0 +1,48 @@
+"""``mapcal calibrate``: X (image_to_tcp) from a run directory or an observations table."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from mapcal.config import load_config
+from mapcal.errors import InputError
+from mapcal.fileio import atomic_write_json, output_file
+
+
+def _observations_path(args) -> Path:
+    if args.observations and args.run_dir:
+        raise InputError("give either a run directory or --observations, not both")
+    if args.observations:
+        return Path(args.observations)
+    if args.run_dir:
+        path = Path(args.run_dir) / "observations.csv"
+        if not path.is_file():
+            raise InputError(f"{str(args.run_dir)!r} is not a run directory: it has no observations.csv")
+        return path
+    raise InputError("nothing to calibrate: give a run directory or --observations F.csv")
+
+
+def calibrate_command(args) -> int:
+    from mapcal.calibration.estimators import METHODS, calibrate
+    from mapcal.calibration.observations import read_observations_csv
+
+    if args.method == "list":
+        for name, fn in METHODS.items():
+            print(f"{name:14s} {(fn.__doc__ or '').strip().splitlines()[0] if fn.__doc__ else ''}")
+        print(f"{'bxp[k]':14s} BXp from virtual point k")
+        return 0
+    if args.out:
+        output_file(args.out)
+    cfg = load_config(args.config).calibration
+    obs = read_observations_csv(_observations_path(args))
+    result = calibrate(obs, cfg, args.method)
+    doc = result.to_json()
+    if args.out:
+        atomic_write_json(args.out, doc)
+        print(f"wrote {args.out}: method {result.method}, {result.n_poses} poses, {result.n_acquisitions} "
+              f"acquisitions, residual RMS {result.residual_rms_mm:.3f} mm", file=sys.stderr)
+    else:
+        print(json.dumps(doc, indent=2))
+    return 0

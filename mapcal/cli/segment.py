@@ -1,0 +1,26 @@
+"""``mapcal segment F.npz``: active-point positions from channel data, as CSV."""
+
+from __future__ import annotations
+
+import sys
+
+from mapcal.acoustics.channel_data import ChannelData
+from mapcal.acoustics.segmentation import load_settings, result_to_csv, segment
+from mapcal.fileio import atomic_write_text, output_file
+
+
+def segment_command(args) -> int:
+    """``mapcal segment F.npz [--out F.csv] [--config F.toml]``: CSV of positions per acquisition."""
+    if getattr(args, "out", None):
+        output_file(args.out)
+    settings = load_settings(getattr(args, "config", None))
+    data = ChannelData.load(args.npz)
+    result = segment(data, settings)
+    text = result_to_csv(result)
+    if getattr(args, "out", None):
+        atomic_write_text(args.out, text)
+        n_ok = int(result.ok.sum())
+        print(f"segment: {n_ok}/{result.n_acq} acquisitions with an arrival -> {args.out}", file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+    return 0
