@@ -31,6 +31,8 @@ import scipy.fft as sfft
 from mapcal.config import SegmentationConfig, load_config
 from mapcal.errors import InputError
 
+__all__ = ["CSV_COLUMNS", "EXTRA_COLUMNS", "ArrayArrivals", "LocalisationCRLB", "SegmentationConfig", "SegmentationResult", "Template", "delay_fisher", "load_settings", "localisation_crlb", "result_to_csv", "segment"]
+
 _COARSE_BLOCK = 4  # acquisitions per coarse FFT block (keeps the transform in cache)
 _FINE_BLOCK = 16  # acquisitions per fine-window FFT block
 _COARSE_BAND = 0.99  # share of the template energy kept by the decimated coarse matched filter
