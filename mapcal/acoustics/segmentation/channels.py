@@ -1,0 +1,189 @@
+"""One array's channel data for a chunk of acquisitions: matched filtering, envelopes and arrival picks (coarse,
+fine and phase), vectorised over acquisitions and elements."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.fft as sfft
+
+from mapcal.config import SegmentationConfig
+
+from .robust import _gather
+from .template import Template
+
+
+_COARSE_BLOCK = 4  # acquisitions per coarse FFT block (keeps the transform in cache)
+_FINE_BLOCK = 16  # acquisitions per fine-window FFT block
+_COARSE_BAND = 0.99  # share of the template energy kept by the decimated coarse matched filter
+
+
+class _Channels:
+    """Matched filtering of one array's channel data (A, n, S): coarse detection on a subset of elements and
+    gated fine delay/amplitude measurements on every element."""
+
+    def __init__(self, n_el: int, tmpl: Template, fs: float, n_samples: int, c_mm_s: float,
+                 cfg: SegmentationConfig, max_distance_mm: float, n_coarse: int):
+        self.tmpl, self.fs, self.S, self.c, self.cfg = tmpl, fs, n_samples, c_mm_s, cfg
+        nc = min(n_el, n_coarse)
+        self.coarse_idx = np.unique(np.round(np.linspace(0, n_el - 1, nc)).astype(int))
+        self.max_distance_mm = max_distance_mm
+        # coarse band: the contiguous rfft bins that hold _COARSE_BAND of |H|², inverse-transformed at reduced length
+        Hs = tmpl.spectrum(n_samples)
+        p = np.abs(Hs) ** 2
+        order = np.argsort(p)[::-1]
+        cum = np.cumsum(p[order]) / p.sum()
+        need = order[: int(np.searchsorted(cum, _COARSE_BAND)) + 1]
+        lo, hi = int(need.min()), int(need.max()) + 1
+        m = min(int(sfft.next_fast_len(max(hi - lo, 8))), Hs.size)
+        lo = max(0, min(lo - (m - (hi - lo)) // 2, Hs.size - m))
+        self.band = (lo, lo + m)
+        self.band_fraction = float(p[lo : lo + m].sum() / p.sum())
+        self.H_band = np.conj(Hs[lo : lo + m]).astype(np.complex64)
+        self.dec = n_samples / m  # full-rate samples per decimated sample
+        # fine window of N samples: template + gate on both sides
+        L = tmpl.length
+        self.N = min(int(sfft.next_fast_len(L + 2 * cfg.gate_samples + 4, real=True)), n_samples)
+        Hn = tmpl.spectrum(self.N)
+        wgt = np.full(Hn.size, 2.0)  # analytic signal: positive frequencies doubled
+        wgt[0] = 1.0
+        if self.N % 2 == 0:
+            wgt[-1] = 1.0
+        self.H_fine = (np.conj(Hn) * wgt).astype(np.complex64)
+
+    def distance(self, lag, t0):
+        """One-way path (mm) of a template-start lag (samples from sample 0)."""
+        return self.c * (t0[:, None] + (lag + self.tmpl.ref) / self.fs)
+
+    def detect(self, rf: np.ndarray, t0: np.ndarray):
+        """Coarse envelope peaks of the subset: distances d_c (A, nc) mm, detection strength (A, nc) (peak power
+        over noise where above ``detect_db``, else 0), noise power of the fine |z| (A,), coarse SNR (dB) of the
+        strongest subset channel (A,)."""
+        cfg, tmpl, fs, c = self.cfg, self.tmpl, self.fs, self.c
+        lo, hi = self.band
+        A = rf.shape[0]
+        pw = np.empty((A, self.coarse_idx.size, hi - lo), np.float32)
+        for i0 in range(0, A, _COARSE_BLOCK):  # matched filter in cache-sized blocks of acquisitions
+            x = rf[i0 : i0 + _COARSE_BLOCK, self.coarse_idx, :].astype(np.float32)
+            X = sfft.rfft(x, axis=-1)
+            z = sfft.ifft(X[..., lo:hi] * self.H_band, axis=-1, overwrite_x=True)
+            p = pw[i0 : i0 + _COARSE_BLOCK]
+            np.square(z.real, out=p)
+            p += z.imag**2
+        scale = (2.0 / self.dec) ** 2  # decimated |z|² -> fine-window |z|²
+        m = pw.shape[-1]
+        # range gate (a slice of decimated lags): distance = c (t0 + (lag + ref)/fs)
+        lag_lo = ((cfg.min_range_mm / c - t0) * fs - tmpl.ref) / self.dec
+        lag_hi = ((self.max_distance_mm / c - t0) * fs - tmpl.ref) / self.dec
+        k_lo = int(np.clip(np.ceil(lag_lo.min()), 1, m - 2))
+        k_hi = int(np.clip(np.floor(lag_hi.max()), k_lo, m - 2))
+        seg = pw[..., k_lo : k_hi + 1]
+        if np.ptp(t0) > 0:  # per-acquisition gates differ: mask the rest
+            kk_ = np.arange(k_lo, k_hi + 1)
+            g = (kk_ >= lag_lo[:, None]) & (kk_ <= lag_hi[:, None])
+            seg = np.where(g[:, None, :], seg, -1.0)
+        k = np.argmax(seg, axis=-1) + k_lo  # (A, nc)
+        kk = k[..., None]
+        y0, ym, yp = (np.take_along_axis(pw, kk + o, -1)[..., 0].astype(np.float64) for o in (0, -1, 1))
+        lm, l0, lp = (np.log(np.maximum(v, 1e-30)) for v in (ym, y0, yp))
+        den = lm - 2 * l0 + lp
+        frac = np.clip(np.where(den < 0, 0.5 * (lm - lp) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
+        lag = (k + frac) * self.dec
+        # noise: mean power away from the peak (one pulse per channel), median over the subset
+        w = int(np.ceil(2 * tmpl.length / self.dec)) + 1
+        near = np.clip(k[..., None] + np.arange(-w, w + 1), 0, m - 1)
+        tot = pw.sum(-1).astype(np.float64) - np.take_along_axis(pw, near, -1).sum(-1)
+        noise = np.median(tot / (m - 2 * w - 1), axis=1) * scale / self.band_fraction
+        floor = 2 * tmpl.e2 * (1 / 12 if rf.dtype.kind in "iu" else 1e-24 * float(y0.max(initial=1e-30)) * scale)
+        noise = np.maximum(noise, floor)  # at least the quantisation noise
+        y0 = y0 * scale
+        ratio = y0 / noise[:, None]
+        pool = ratio >= 10 ** (cfg.detect_db / 10)
+        peak_amp = np.sqrt(y0.max(axis=1)) / tmpl.e2
+        snr = 20 * np.log10(np.maximum(peak_amp, 1e-30) / np.sqrt(noise / (2 * tmpl.e2)))
+        return self.distance(lag, t0), np.where(pool, ratio, 0.0), noise, snr
+
+    def windows(self, rf: np.ndarray, t0: np.ndarray, d_pred: np.ndarray):
+        """Analytic matched-filter output z (A, n, N) and its power |z|² on windows around the predicted arrivals
+        d_pred (A, n) mm; window starts s0 (A, n), predicted lag kp in window samples, whether the window holds it."""
+        tmpl, fs, c, N, S = self.tmpl, self.fs, self.c, self.N, self.S
+        G = self.cfg.gate_samples
+        kp_abs = (d_pred / c - t0[:, None]) * fs - tmpl.ref  # predicted template-start lag (samples)
+        finite = np.isfinite(kp_abs)
+        kp_abs = np.where(finite, kp_abs, -1e9)
+        s0 = np.clip(np.floor(kp_abs).astype(np.int64) - G - 1, 0, S - N)
+        A, n = s0.shape
+        z = np.empty((A, n, N), np.complex64)
+        env = np.empty((A, n, N), np.float32)
+        Z = np.zeros((min(A, _FINE_BLOCK), n, N), np.complex64)
+        nh = self.H_fine.size
+        for i0 in range(0, A, _FINE_BLOCK):
+            sl = slice(i0, i0 + _FINE_BLOCK)
+            win = _gather(rf[sl], s0[sl, :, None] + np.arange(N)).astype(np.float32)
+            Zb = Z[: win.shape[0]]
+            np.multiply(sfft.rfft(win, axis=-1), self.H_fine, out=Zb[..., :nh])
+            zb = sfft.ifft(Zb, axis=-1)
+            z[sl] = zb
+            e = env[sl]
+            np.square(zb.real, out=e)
+            e += zb.imag**2
+        kp = kp_abs - s0
+        inside = finite & (kp >= 1) & (kp <= N - tmpl.length - 1)
+        return z, env, s0, kp, inside
+
+    def pick_envelope(self, env, kp, inside, gate: float):
+        """Per element: template-start lag (window samples) at the envelope maximum within ±gate of kp, refined by
+        a parabola through log|z|² (exact for a Gaussian envelope); amplitude (input units); usable (bool)."""
+        tmpl, N = self.tmpl, self.N
+        hi = N - tmpl.length - 1
+        g = int(np.floor(gate + 0.5))
+        k0 = np.rint(kp).astype(np.int64)
+        offs = np.arange(-g - 1, g + 2)
+        ks = k0[..., None] + offs  # gate plus one guard lag on each side
+        e = _gather(env, np.clip(ks, 0, N - 1))
+        valid = (ks >= 1) & (ks <= hi) & (np.abs(ks - kp[..., None]) <= gate + 0.5)
+        valid[..., 0] = valid[..., -1] = False
+        j = np.argmax(np.where(valid, e, -1.0), axis=-1)[..., None]
+        e0, em, ep = (np.take_along_axis(e, j + o, -1)[..., 0] for o in (0, -1, 1))
+        lm, l0, lp = (np.log(np.maximum(v, 1e-30)) for v in (em, e0, ep))
+        den = lm - 2 * l0 + lp
+        frac = np.clip(np.where(den < 0, 0.5 * (lm - lp) / np.where(den < 0, den, -1.0), 0.0), -1.0, 1.0)
+        peak = np.exp(0.5 * (l0 - 0.25 * (lm - lp) * frac))
+        lag = (k0 + offs[j[..., 0]]) + frac
+        amp = peak / tmpl.e2
+        return lag, amp, inside & np.any(valid, axis=-1) & (amp > 0)
+
+    def pick_phase(self, z, kp, inside, flip: bool):
+        """Per element: template-start lag from the carrier phase at the lag nearest the reference kp (the fitted
+        arrival), with an inverted pulse (phase + π) allowed when nearer if ``flip``; amplitude; usable."""
+        tmpl, N = self.tmpl, self.N
+        kn = np.rint(np.clip(kp, 0, N - tmpl.length)).astype(np.int64)
+        zn = _gather(z, kn[..., None])[..., 0]
+        ph = np.angle(zn)
+        delta = tmpl.delay_from_phase(ph)
+        if flip:  # an inverted pulse (a directivity side lobe): take it when nearer kp
+            delta_n = tmpl.delay_from_phase(ph - np.pi)
+            delta = np.where(np.abs(kn - delta_n - kp) < np.abs(kn - delta - kp), delta_n, delta)
+        lag = kn - delta
+        amp = np.abs(zn) / (tmpl.e2 * tmpl.mag_at(delta))
+        return lag, amp, inside & (amp > 0)
+
+    def weights(self, amp, noise, usable, min_snr_db: float, phase: bool):
+        """1/σ_d² (mm⁻²) per element from its amplitude and the noise (CRLB of the phase or of the envelope
+        delay), 0 below ``min_snr_db`` (matched-filter output SNR A·sqrt(Σh²)/σ)."""
+        tmpl = self.tmpl
+        sig2 = noise[:, None] / (2 * tmpl.e2)  # per-sample noise variance
+        d2 = tmpl.d2 if phase else tmpl.d2_env
+        var_d = sig2 / np.maximum(amp**2 * d2, 1e-300) * (self.c / self.fs) ** 2
+        snr_mf = amp * np.sqrt(tmpl.e2 / sig2)
+        keep = usable & (snr_mf >= 10 ** (min_snr_db / 20))
+        return np.where(keep, 1.0 / np.where(keep, var_d, 1.0), 0.0)
+
+    def summary(self, amp, usable, noise):
+        """Array amplitude (RMS over elements, noise-debiased), strongest channel's SNR (dB), noise σ."""
+        sig = np.sqrt(noise / (2 * self.tmpl.e2))
+        n = np.sum(usable, axis=1)
+        a2 = np.where(usable, amp**2 - 2 * sig[:, None] ** 2 / self.tmpl.e2, 0.0)
+        amplitude = np.where(n > 0, np.sqrt(np.maximum(a2.sum(1) / np.maximum(n, 1), 0.0)), np.nan)
+        peak = np.where(usable, amp, 0.0).max(axis=1)
+        snr = np.where(n > 0, 20 * np.log10(np.maximum(peak, 1e-30) / sig), np.nan)
+        return amplitude, snr, sig

@@ -1,0 +1,136 @@
+"""The public entry point, ``segment(channel_data, config)``: input checks, chunking, and the result."""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from mapcal.config import SegmentationConfig
+from mapcal.errors import InputError
+
+from .channels import _Channels
+from .fits import _segment_chunk
+from .geometry import _Line
+from .results import ArrayArrivals, SegmentationResult
+from .template import _template
+
+
+def _get(cd, key):
+    if isinstance(cd, Mapping):
+        return cd.get(key)
+    return getattr(cd, key, None)
+
+
+def _validate(cd, source: str = "channel data") -> None:
+    """InputError (one line) for bad channel data (mapcal.acoustics.channel_data's checks plus segmentation's needs)."""
+    from mapcal.acoustics.channel_data import _check  # noqa: PLC0415
+
+    d = {k: _get(cd, k) for k in ("rf", "fs", "t0", "sos", "elements_mm", "rf2", "elements2_mm", "f0", "pulse")}
+    _check(d, source)
+    rf = np.asarray(d["rf"])
+    if rf.dtype.kind == "f" and not np.all(np.isfinite(rf)):
+        raise InputError(f"{source}: 'rf' contains NaN or infinite values")
+    if rf.shape[2] < 32:
+        raise InputError(f"{source}: 'rf' has {rf.shape[2]} samples per channel; segmentation needs at least 32")
+    if d.get("rf2") is not None and np.asarray(d["rf2"]).shape[2] < 32:
+        raise InputError(f"{source}: 'rf2' has fewer than 32 samples per channel; segmentation needs at least 32")
+    if not np.all(np.isfinite(np.asarray(d["t0"], float))):
+        raise InputError(f"{source}: 't0' must be finite (s)")
+
+
+def segment(channel_data, config: SegmentationConfig | None = None) -> SegmentationResult:
+    """Source position per acquisition from channel data (a ChannelData or a mapping of the NPZ keys).
+
+    Linear array: lateral_mm and range_mm. Bi-plane (rf2 present and both arrays see the source): the 3-D
+    position (lateral, axial, elevation). ok False (positions NaN) where no arrival is found. InputError for bad
+    input."""
+    cfg = config or SegmentationConfig()
+    _validate(channel_data)
+    rf = np.asarray(_get(channel_data, "rf"))
+    A = rf.shape[0]
+    fs = float(np.asarray(_get(channel_data, "fs")))
+    t0 = np.broadcast_to(np.asarray(_get(channel_data, "t0"), float), (A,)).astype(float)
+    c = float(np.asarray(_get(channel_data, "sos"))) * 1e3  # mm/s
+    f0 = cfg.f0_hz if cfg.f0_hz is not None else _get(channel_data, "f0")
+    pulse = _get(channel_data, "pulse")
+    tmpl = _template(None if pulse is None else np.asarray(pulse, float).tobytes(), None if f0 is None else float(f0),
+                     fs, cfg.fractional_bandwidth)
+    line = _Line(np.asarray(_get(channel_data, "elements_mm"), float))
+    half = float(np.max(np.abs(line.a)))
+    rf2 = _get(channel_data, "rf2") if cfg.biplane else None
+    el2 = None if rf2 is None else np.asarray(_get(channel_data, "elements2_mm"), float)
+    rf2 = None if rf2 is None else np.asarray(rf2)
+
+    def processors(c_cfg):
+        lin = _Channels(line.n, tmpl, fs, rf.shape[2], c, c_cfg, np.hypot(cfg.max_range_mm, 2 * half),
+                        c_cfg.coarse_elements)
+        if rf2 is None:
+            return lin, None
+        far = float(np.max(np.linalg.norm(el2 - line.centre, axis=1)))
+        return lin, _Channels(el2.shape[0], tmpl, fs, rf2.shape[2], c, c_cfg, cfg.max_range_mm + far + half,
+                              c_cfg.coarse_elements2)
+
+    lin, cvx = processors(cfg)
+    # retry of the acquisitions without an arrival: the coarse search on every element (a small receiving
+    # aperture at short range or a weak signal can leave too few detections in the subset)
+    full_cfg = cfg.model_copy(update={"coarse_elements": line.n})
+    retry = cfg.retry_all_elements and lin.coarse_idx.size < line.n
+    lin_f = processors(full_cfg)[0] if retry else None
+    rng = np.random.default_rng(cfg.seed)
+    parts = []
+    for i0 in range(0, A, cfg.chunk):
+        sl = slice(i0, min(A, i0 + cfg.chunk))  # a view, not a copy
+        parts.append(_segment_chunk(lin, line, rf[sl], t0[sl], rng, cfg, cvx, None if rf2 is None else rf2[sl], el2,
+                                    lin_f, full_cfg))
+    r = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return _assemble(line, r)
+
+
+def _assemble(line: _Line, r: dict) -> SegmentationResult:
+    A = r["ok"].shape[0]
+    nan = np.full(A, np.nan)
+    ok = r["ok"]
+    th, cov = r["theta"], r["cov"]
+    ux = line.u[0]
+    lateral = line.centre[0] + th[:, 0] * ux
+    rng_ = np.sqrt(np.maximum(th[:, 1], 0.0))
+    sd_lat = np.sqrt(np.maximum(cov[:, 0, 0], 0)) * abs(ux)
+    sd_rng = np.sqrt(np.maximum(cov[:, 1, 1], 0)) / np.maximum(2 * rng_, 1e-9)
+    axial, elev, sd_ax, sd_el = nan.copy(), nan.copy(), nan.copy(), nan.copy()
+    is3d = np.zeros(A, bool)
+    n_el = r["n_used"]
+    linear = ArrayArrivals(r["dist"], r["amp"], r["noise_sd"], r["amplitude"], r["snr_db"], ok, r["n_used"], th, cov)
+    convex = None
+    if "s" in r:
+        use = r["is3d"] & ok
+        s, c3 = r["s"], r["cov3"]
+        is3d = use
+        lateral = np.where(use, s[:, 0], lateral)
+        axial = np.where(use, s[:, 1], axial)
+        elev = np.where(use, s[:, 2], elev)
+        _, dist = line.coords(s)
+        rng_ = np.where(use, dist, rng_)
+        sd = np.sqrt(np.maximum(np.diagonal(c3, axis1=1, axis2=2), 0))
+        sd_lat = np.where(use, sd[:, 0], sd_lat)
+        sd_ax = np.where(use, sd[:, 1], sd_ax)
+        sd_el = np.where(use, sd[:, 2], sd_el)
+        rel = s - line.centre
+        perp = rel - (rel @ line.u)[:, None] * line.u
+        gr = perp / np.maximum(np.linalg.norm(perp, axis=1, keepdims=True), 1e-9)
+        sd_rng = np.where(use, np.sqrt(np.maximum(np.einsum("ai,aij,aj->a", gr, c3, gr), 0)), sd_rng)
+        n_el = np.where(use, r["n_used3"], n_el)
+        convex = ArrayArrivals(r["dist2"], r["amp2"], r["noise2_sd"], np.where(use, r["amplitude2"], np.nan),
+                               np.where(use, r["snr2_db"], np.nan), use, r["n_used2"], s, c3)
+
+    def mask(v):
+        return np.where(ok, v, np.nan)
+
+    r["amplitude"], r["snr_db"] = mask(r["amplitude"]), mask(r["snr_db"])
+    linear.amplitude, linear.snr_db = r["amplitude"], r["snr_db"]
+
+    return SegmentationResult(
+        lateral_mm=mask(lateral), axial_mm=mask(axial), elevation_mm=mask(elev), range_mm=mask(rng_),
+        amplitude=r["amplitude"], snr_db=r["snr_db"], ok=ok.copy(), is3d=is3d,
+        sd_lateral_mm=mask(sd_lat), sd_axial_mm=mask(sd_ax), sd_elevation_mm=mask(sd_el), sd_range_mm=mask(sd_rng),
+        n_elements=np.where(ok, n_el, 0), linear=linear, convex=convex)
