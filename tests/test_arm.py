@@ -1,4 +1,4 @@
-"""Simulated UR5 (envs/arm.py): IK, UR-like motion profiles, protective stop, readback errors, determinism."""
+"""Simulated UR5 (envs/arm/): IK, UR-like motion profiles, protective stop, readback errors, determinism."""
 
 import os
 
@@ -17,7 +17,7 @@ from envs.arm import (  # noqa: E402
 )
 from mapcal.kinematics import fk_dh  # noqa: E402
 from envs.scene import build_scene  # noqa: E402
-from mapcal.calibration.geometry import pose_to_transform, rotation_angle_deg, transform_to_pose  # noqa: E402
+from mapcal.calibration.geometry import pose_to_transform, pose_to_transform_m, rotation_angle_deg, transform_m_to_pose, transform_to_pose  # noqa: E402
 from mapcal.calibration.synthetic import grid_rotations  # noqa: E402
 from mapcal.config import Config, SimulationConfig  # noqa: E402
 from mapcal.errors import InputError  # noqa: E402
@@ -47,7 +47,7 @@ def protocol_poses(arm):
 
 def pose_error(pose_a, pose_b):
     """(translation m, rotation rad) between two ur_rtde poses."""
-    A, B = pose_to_transform(pose_a, translation_scale=1.0), pose_to_transform(pose_b, translation_scale=1.0)
+    A, B = pose_to_transform_m(pose_a), pose_to_transform_m(pose_b)
     return np.linalg.norm(A[:3, 3] - B[:3, 3]), np.radians(rotation_angle_deg(A[:3, :3], B[:3, :3]))
 
 
@@ -133,7 +133,7 @@ def test_move_l_reaches_target_straight_line_and_respects_profile():
         # the commanded TCP path: straight, within the tool speed / acceleration (and 4x for the rotation)
         T = fk_dh(mo.q[: mo.n_move], arm.dh) @ arm.scene.tcp_in_flange
         p = T[:, :3, 3]
-        start, end = p[0], pose_to_transform(pose, translation_scale=1.0)[:3, 3]
+        start, end = p[0], pose_to_transform_m(pose)[:3, 3]
         axis = (end - start) / np.linalg.norm(end - start)
         off_line = np.linalg.norm(np.cross(p - start, axis), axis=1)
         assert off_line.max() < 2e-6
@@ -146,9 +146,9 @@ def test_move_l_reaches_target_straight_line_and_respects_profile():
         assert w.max() <= MOVEL_ANGULAR_PER_LINEAR * 0.25 * (1 + 1e-3)
         assert np.abs(mo.qd).max() <= np.pi
     # a pure rotation runs the orientation trapezoid: 4 rad/s and 4.8 rad/s² for the defaults
-    T = pose_to_transform(arm.get_actual_tcp_pose(), translation_scale=1.0)
-    Rz = pose_to_transform([0, 0, 0, 0, 0, np.radians(40)], translation_scale=1.0)
-    target = transform_to_pose(T @ Rz, translation_scale=1.0)
+    T = pose_to_transform_m(arm.get_actual_tcp_pose())
+    Rz = pose_to_transform_m([0, 0, 0, 0, 0, np.radians(40)])
+    target = transform_m_to_pose(T @ Rz)
     mo = arm.move_l(target)
     assert mo.duration_s == pytest.approx(trapezoid(np.radians(40), 1.0, 4.8)[0], abs=arm.dt)
     assert pose_error(arm.true_tcp_pose(), target)[0] < 1e-4
@@ -163,11 +163,11 @@ def test_speed_limits_refused():
     with pytest.raises(MotionLimitError, match="speed"):
         arm.move_l(arm.get_actual_tcp_pose(), speed=3.5)
     # a fast 60° turn about the TCP z axis needs the wrist above 180°/s: refused before moving
-    T = pose_to_transform(arm.get_actual_tcp_pose(), translation_scale=1.0)
-    Rz = pose_to_transform([0, 0, 0, 0, 0, np.radians(60)], translation_scale=1.0)
+    T = pose_to_transform_m(arm.get_actual_tcp_pose())
+    Rz = pose_to_transform_m([0, 0, 0, 0, 0, np.radians(60)])
     t0, q0 = arm.sim_time_s, arm.true_q()
     with pytest.raises(MotionLimitError, match="180°/s"):
-        arm.move_l(transform_to_pose(T @ Rz, translation_scale=1.0), speed=3.0, acceleration=150.0)
+        arm.move_l(transform_m_to_pose(T @ Rz), speed=3.0, acceleration=150.0)
     assert arm.sim_time_s == t0 and np.array_equal(arm.true_q(), q0)
 
 

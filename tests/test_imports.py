@@ -1,7 +1,7 @@
 """The layers point one way: an AST walk of every import in mapcal/ and envs/ (module level and inside
 functions) finds no import cycle and no arrow from a lower layer into a higher one.
 
-Layers, lowest first: the ground floor (config, errors, fileio, probe, medium, kinematics), the calibration
+Layers, lowest first: the ground floor (config, errors, fileio, probe, medium, kinematics, motion), the calibration
 math, the acoustics; then the outputs and the protocol; the study and the command line on top. envs/ (the
 simulation) may use the ground floor, the math and the acoustics, never the protocol, the outputs, the study or
 the command line. The one place that builds a rig, mapcal.cli.rig, is the composition root: only the command
@@ -17,7 +17,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 GROUND = ("mapcal", "mapcal.config", "mapcal.errors", "mapcal.fileio", "mapcal.probe", "mapcal.medium",
-          "mapcal.kinematics")
+          "mapcal.kinematics", "mapcal.motion")
 CORE = ("mapcal.calibration", "mapcal.acoustics")
 ABOVE_CORE = ("envs", "mapcal.protocol", "mapcal.outputs", "mapcal.study", "mapcal.cli")
 

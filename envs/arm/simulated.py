@@ -26,144 +26,28 @@ Motions are synchronous (``move_j``, ``move_l``) or started and stepped (``start
 step and fed to the model's position servos (kp, kv), with gravity compensated by the model (``gravcomp``) and
 the controller's feed-forward added through the set-point: ctrl = q_ref + [(kv + b)·q̇_ref + M·q̈_ref] / kp.
 (Without it the kv = 400 N·m·s/rad servo lags ~8 mrad at 0.4 rad/s and is still ~0.2 mm off after a 50 ms
-settle.) Contacts (``scene.collisions``) are checked after every physics step: :class:`ProtectiveStop`.
-"""
+settle.) Contacts (``scene.collisions``) are checked after every physics step: :class:`ProtectiveStop`."""
 
 from __future__ import annotations
 
+from envs.scene import Scene, collisions
 import copy
 import math
-from dataclasses import dataclass, field
 
+from scipy.spatial.transform import Rotation
 import mujoco
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from mapcal.kinematics import DH, dh_link_transforms, dh_table, fk_dh
-from envs.scene import Scene, collisions
-from mapcal.calibration.geometry import pose_to_transform, transform_to_pose
+from mapcal.calibration.geometry import pose_to_transform_m, transform_m_to_pose
 from mapcal.config import Config
-from mapcal.errors import InputError, MapcalError
+from mapcal.kinematics import DH, dh_table, fk_dh
+from mapcal.motion import MOVEL_ANGULAR_PER_LINEAR, sample_trapezoid, trapezoid
 
-# ur_rtde's argument checks (rtde_control_interface.cpp); the joint limits are read from the model if present
-JOINT_SPEED_LIMIT = math.pi  # rad/s (180°/s)
-JOINT_ACCEL_LIMIT = 40.0  # rad/s²
-TOOL_SPEED_LIMIT = 3.0  # m/s
-TOOL_ACCEL_LIMIT = 150.0  # m/s²
-# moveL: the orientation gets its own trapezoid with ω = 4·v (rad/s per m/s) and ω̇ = 4·a; the longer of the two
-# sets the time (UR forum, forum.universal-robots.com/t/movel-tool-angular-speed/15912; not in UR's manuals)
-MOVEL_ANGULAR_PER_LINEAR = 4.0
-STOPJ_DECELERATION = 2.0  # rad/s², ur_rtde stopJ default
-PATH_TOL_M = 1e-6  # moveL: the joint-space (cubic Hermite) path between IK knots stays this close to the line
-PATH_TOL_RAD = 1e-6
-FF_INERTIA_SAMPLE_S = 0.05  # the inertia feed-forward evaluates M(q) this often along a profile (s)
-
-
-class UnreachableError(InputError):
-    """A TCP pose (or a moveL path) that the arm's inverse kinematics cannot reach."""
-
-
-class MotionLimitError(InputError):
-    """A motion refused before it starts: speed/acceleration out of range, or joints that would exceed 180°/s."""
-
-
-class ProtectiveStop(MapcalError, RuntimeError):
-    """The arm touched something during a motion and stopped, as the real arm's protective stop would.
-
-    ``pairs``: geom-name pairs in contact; ``sim_time_s``: when; ``q``: encoder joints where it stopped (rad).
-    Further motions are refused until :meth:`SimulatedArm.unlock_protective_stop`."""
-
-    def __init__(self, message: str, pairs=(), sim_time_s: float = float("nan"), q=None):
-        super().__init__(message)
-        self.pairs = tuple(pairs)
-        self.sim_time_s = sim_time_s
-        self.q = None if q is None else np.array(q)
-
-
-@dataclass(frozen=True)
-class PoseCheck:
-    """One pose of :meth:`SimulatedArm.check_poses`: ``q`` (rad) where reachable, contacts at the target."""
-
-    index: int
-    reachable: bool
-    q: np.ndarray | None
-    collisions: tuple[tuple[str, str], ...]
-    reason: str = ""
-
-    @property
-    def ok(self) -> bool:
-        return self.reachable and not self.collisions
-
-
-@dataclass
-class Motion:
-    """A planned motion sampled at every physics step (index k ends at ``t[k]`` s after the start).
-
-    ``q``/``qd``/``qdd``: joint set-points (rad, rad/s, rad/s²); the first ``n_move`` steps are the profile, the
-    rest the settle phase; ``delta``: the transmission offset at each step (rad); ``q_actual``: physical joints
-    after each step (filled while it runs); ``knots``: moveL IK knots (path parameter u, q, dq/du)."""
-
-    kind: str
-    t: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray
-    qdd: np.ndarray
-    n_move: int
-    delta: np.ndarray
-    target_q: np.ndarray
-    target_pose: np.ndarray | None = None
-    q_actual: np.ndarray = field(default=None, repr=False)
-    knots: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(default=None, repr=False)
-    index: int = 0
-    _drive: tuple | None = field(default=None, repr=False)
-
-    @property
-    def n(self) -> int:
-        return len(self.t)
-
-    @property
-    def duration_s(self) -> float:
-        """Profile time (without the settle phase), s."""
-        return float(self.t[self.n_move - 1]) if self.n_move else 0.0
-
-    @property
-    def done(self) -> bool:
-        return self.index >= self.n
-
-
-# ------------------------------------------------------------------------------------------------ helpers
-def trapezoid(distance: float, speed: float, accel: float) -> tuple[float, float, float]:
-    """Time-optimal trapezoid (triangle if short) over ``distance`` >= 0: (duration, accel time, peak speed)."""
-    if distance <= 0.0:
-        return 0.0, 0.0, 0.0
-    ta = speed / accel
-    if accel * ta * ta >= distance:  # never reaches cruise speed
-        ta = math.sqrt(distance / accel)
-        return 2.0 * ta, ta, accel * ta
-    return 2.0 * ta + (distance - accel * ta * ta) / speed, ta, speed
-
-
-def sample_trapezoid(t: np.ndarray, distance: float, accel: float, duration: float, ta: float, vpeak: float):
-    """Position, speed and acceleration of a :func:`trapezoid` profile at times ``t`` (clipped to [0, T])."""
-    t = np.clip(np.asarray(t, float), 0.0, duration)
-    tb = duration - t
-    s = np.where(t < ta, 0.5 * accel * t * t,
-                 np.where(tb < ta, distance - 0.5 * accel * tb * tb, 0.5 * accel * ta * ta + vpeak * (t - ta)))
-    sd = np.where(t < ta, accel * t, np.where(tb < ta, accel * tb, vpeak))
-    sdd = np.where(t < ta, accel, np.where(tb < ta, -accel, 0.0))
-    sdd = np.where(t >= duration, 0.0, sdd)
-    return s, sd, sdd
-
-
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (rad) of a 3x3 rotation matrix (fast, exact up to π)."""
-    quat = np.empty(4)
-    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(R).ravel())
-    if quat[0] < 0:
-        quat = -quat
-    v = quat[1:]
-    s = math.sqrt(v @ v)
-    return v * (2.0 * math.atan2(s, quat[0]) / s) if s > 1e-300 else 2.0 * v
+from .dh import _perturb_model, perturbed_dh
+from .errors import MotionLimitError, ProtectiveStop, UnreachableError
+from .limits import FF_INERTIA_SAMPLE_S, JOINT_ACCEL_LIMIT, JOINT_SPEED_LIMIT, PATH_TOL_M, PATH_TOL_RAD, STOPJ_DECELERATION, TOOL_ACCEL_LIMIT, TOOL_SPEED_LIMIT
+from .mjconv import _rotvec
+from .motion import Motion, PoseCheck, _hermite
 
 
 def _fast_index(idx):
@@ -172,75 +56,6 @@ def _fast_index(idx):
     return slice(int(idx[0]), int(idx[-1]) + 1) if np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))) else idx
 
 
-def _rigid(pos, quat) -> np.ndarray:
-    T = np.eye(4)
-    mat = np.empty(9)
-    mujoco.mju_quat2Mat(mat, np.asarray(quat, float))
-    T[:3, :3] = mat.reshape(3, 3)
-    T[:3, 3] = pos
-    return T
-
-
-def _pos_quat(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    quat = np.empty(4)
-    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(T[:3, :3]).ravel())
-    return T[:3, 3].copy(), quat
-
-
-def _link_constant(d: float, a: float, alpha: float, theta: float = 0.0) -> np.ndarray:
-    """Rz(theta) Tz(d) Tx(a) Rx(alpha), metres."""
-    return dh_link_transforms(np.full(6, theta), DH("link", a=(a,) * 6, d=(d,) * 6, alpha=(alpha,) * 6))[0]
-
-
-def _hermite(us: np.ndarray, qs: np.ndarray, dqs: np.ndarray, u: np.ndarray):
-    """Cubic Hermite through knots (us (K,), qs (K, 6), dq/du (K, 6)) at u (N,): q, dq/du, d²q/du²."""
-    u = np.asarray(u, float)
-    i = np.clip(np.searchsorted(us, u, side="right") - 1, 0, len(us) - 2)
-    h = (us[i + 1] - us[i])[:, None]
-    s = ((u - us[i]) / h[:, 0])[:, None]
-    qa, qb, ma, mb = qs[i], qs[i + 1], dqs[i] * h, dqs[i + 1] * h
-    s2, s3 = s * s, s * s * s
-    q = (2 * s3 - 3 * s2 + 1) * qa + (s3 - 2 * s2 + s) * ma + (-2 * s3 + 3 * s2) * qb + (s3 - s2) * mb
-    dq = ((6 * s2 - 6 * s) * (qa - qb) + (3 * s2 - 4 * s + 1) * ma + (3 * s2 - 2 * s) * mb) / h
-    d2q = ((12 * s - 6) * (qa - qb) + (6 * s - 4) * ma + (6 * s - 2) * mb) / (h * h)
-    return q, dq, d2q
-
-
-def perturbed_dh(table: DH, delta: np.ndarray) -> DH:
-    """The DH table with ``delta`` (6, 4) = [δθ, δd, δa, δα] per joint added (δθ is returned separately)."""
-    return DH(f"{table.name}-perturbed",
-              a=tuple(np.add(table.a, delta[:, 2])), d=tuple(np.add(table.d, delta[:, 1])),
-              alpha=tuple(np.add(table.alpha, delta[:, 3])))
-
-
-def _perturb_model(model: mujoco.MjModel, scene: Scene, table: DH, delta: np.ndarray) -> None:
-    """Apply a DH perturbation (see module doc) to ``model`` in place, in the Base (= world) frame."""
-    data = mujoco.MjData(model)
-    qadr = scene.qpos_adr
-    data.qpos[qadr] = scene.home_q
-    mujoco.mj_kinematics(model, data)
-    frames = fk_dh(scene.home_q, table, all_frames=True)  # (7, 4, 4): DH frames 0 (Base) .. 6 (flange)
-    joint_bodies = [model.joint(n).bodyid[0] for n in scene.joint_names]
-    for i, b in enumerate(joint_bodies):
-        X_b = np.eye(4)
-        X_b[:3, :3] = data.xmat[b].reshape(3, 3)
-        X_b[:3, 3] = data.xpos[b]
-        F = np.linalg.inv(X_b) @ frames[i + 1]  # DH frame i in body b (constant)
-        C = _link_constant(table.d[i], table.a[i], table.alpha[i])
-        Cp = _link_constant(table.d[i] + delta[i, 1], table.a[i] + delta[i, 2], table.alpha[i] + delta[i, 3],
-                            delta[i, 0])
-        G = F @ np.linalg.inv(C) @ Cp @ np.linalg.inv(F)  # the error expressed in body b
-        for c in np.flatnonzero(model.body_parentid == b):
-            if c == b:
-                continue
-            model.body_pos[c], model.body_quat[c] = _pos_quat(G @ _rigid(model.body_pos[c], model.body_quat[c]))
-        if i == len(joint_bodies) - 1:  # the flange and tool sites sit on the last link
-            for s in np.flatnonzero(model.site_bodyid == b):
-                model.site_pos[s], model.site_quat[s] = _pos_quat(G @ _rigid(model.site_pos[s], model.site_quat[s]))
-                model.site_sameframe[s] = 0  # the compiler's "same orientation as the body" shortcut no longer holds
-
-
-# --------------------------------------------------------------------------------------------------- arm
 class SimulatedArm:
     """A simulated UR arm on ``scene`` (see module doc). ``rng`` seeds the DH error, encoder noise and
     repeatability (independent child streams); ``timestep`` overrides the physics step (s)."""
@@ -327,7 +142,7 @@ class SimulatedArm:
     def set_tcp(self, tcp_offset) -> None:
         """ur_rtde ``setTcp``: the TCP's pose in the flange frame, ``[x, y, z, rx, ry, rz]`` (m, rotvec)."""
         offset = np.asarray(tcp_offset, dtype=float)
-        self._T_ft = pose_to_transform(offset, translation_scale=1.0)
+        self._T_ft = pose_to_transform_m(offset)
         self._T_tf = np.linalg.inv(self._T_ft)
 
     def reseed(self, rng: np.random.Generator) -> None:
@@ -398,7 +213,7 @@ class SimulatedArm:
         """Nominal (controller) FK: TCP pose(s) (..., 6) in Base, m + rotvec, for joints (..., 6) (default:
         the encoder reading), like ``getForwardKinematics``."""
         q = self._reading() if q is None else np.asarray(q, float)
-        return transform_to_pose(fk_dh(q, self.dh) @ self._T_ft, translation_scale=1.0)
+        return transform_m_to_pose(fk_dh(q, self.dh) @ self._T_ft)
 
     def stop(self, deceleration: float = STOPJ_DECELERATION) -> None:
         """Decelerate a started motion to rest in joint space at ``deceleration`` (rad/s², ``stopJ``), then
@@ -436,7 +251,7 @@ class SimulatedArm:
 
     def true_tcp_pose(self) -> np.ndarray:
         """TRUTH: physical TCP pose in Base, ur_rtde pose (m, rotvec). Evaluation only."""
-        return transform_to_pose(self.true_flange_in_base() @ self._T_ft, translation_scale=1.0)
+        return transform_m_to_pose(self.true_flange_in_base() @ self._T_ft)
 
     def true_image_to_base_mm(self) -> np.ndarray:
         """TRUTH: the image frame in Base, 4x4 mm. Evaluation only."""
@@ -466,7 +281,7 @@ class SimulatedArm:
         """Joints q (6,) rad that put the TCP at ``tcp_pose`` (ur_rtde pose in Base, m + rotvec) in the
         nominal model: damped least squares on ``mj_jacSite`` from ``q_seed`` (default: the current set-point),
         so it converges to the nearest branch. Raises :class:`UnreachableError`."""
-        T = pose_to_transform(np.asarray(tcp_pose, float), translation_scale=1.0)
+        T = pose_to_transform_m(np.asarray(tcp_pose, float))
         seed = self._q_ref if q_seed is None else np.asarray(q_seed, float)
         return self._ik(T @ self._T_tf, seed, tol_m, tol_rad, max_iter, tcp_pose)
 
@@ -505,7 +320,7 @@ class SimulatedArm:
             if step > 0.3:
                 dq *= 0.3 / step
             q = np.minimum(np.maximum(q + dq, self._lo), self._hi)
-        pose = transform_to_pose(T_flange @ self._T_ft, translation_scale=1.0) if pose_for_msg is None else pose_for_msg
+        pose = transform_m_to_pose(T_flange @ self._T_ft) if pose_for_msg is None else pose_for_msg
         raise UnreachableError(
             f"TCP pose {np.array2string(np.asarray(pose), precision=4, separator=', ')} (m, rotvec) is unreachable "
             f"for the {self.dh.name.upper()} from joints {np.array2string(seed, precision=3, separator=', ')}: "
@@ -619,7 +434,7 @@ class SimulatedArm:
             raise MotionLimitError(f"moveL acceleration {acceleration} m/s² is outside (0, {TOOL_ACCEL_LIMIT}]")
         q0 = self._q_ref.copy()
         T0 = fk_dh(q0, self.dh) @ self._T_ft
-        T1 = pose_to_transform(pose1, translation_scale=1.0)
+        T1 = pose_to_transform_m(pose1)
         q1 = self._ik(T1 @ self._T_tf, q0, pose_for_msg=pose1)
         dp = T1[:3, 3] - T0[:3, 3]
         w = _rotvec(T0[:3, :3].T @ T1[:3, :3])  # body-frame rotation vector of the move

@@ -24,11 +24,9 @@ from mapcal.calibration.geometry import pose_to_transform, transform_to_pose
 from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm
 from mapcal.config import ProtocolConfig
 from mapcal.errors import InputError
+from mapcal.motion import MOVEL_ANGULAR_PER_LINEAR, trapezoid_time  # the simulated arm's timing too
 
 PLAN_FORMAT = "mapcal.plan/1"
-# UR moveL: the orientation runs its own trapezoid at 4x the linear speed/acceleration (rad/s per m/s); the longer
-# of the two sets the time (same rule as envs.arm.MOVEL_ANGULAR_PER_LINEAR)
-MOVEL_ANGULAR_PER_LINEAR = 4.0
 
 Check = Callable[[np.ndarray], Sequence]  # (n, 6) ur_rtde poses -> n objects with .ok, .reason, .q
 
@@ -108,13 +106,6 @@ def layout_offsets_mm(protocol: ProtocolConfig) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------- timing
-def _trapezoid_time(distance, speed: float, accel: float) -> np.ndarray:
-    """Time (s) of a time-optimal trapezoid (triangle if short) over ``distance`` >= 0 (vectorised)."""
-    d = np.maximum(np.asarray(distance, dtype=float), 0.0)
-    d_ramp = speed * speed / accel  # distance of accelerating to speed and back
-    return np.where(d < d_ramp, 2.0 * np.sqrt(d / accel), d / speed + speed / accel)
-
-
 def _rotvec_near(rotvec: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """Each rotation vector (..., 3) or its equivalent of angle theta - 2*pi, whichever is nearer ``ref`` (3,), so
     that poses near a 180° orientation do not flip sign from one acquisition to the next."""
@@ -142,14 +133,14 @@ def _leg_times(pose_a, pose_b, q_a, q_b, kind: str, protocol: ProtocolConfig) ->
     (the longer of the translation and rotation trapezoids)."""
     if kind == "movej":
         dist = np.abs(np.asarray(q_b, float) - np.asarray(q_a, float)).max(axis=-1)
-        return _trapezoid_time(dist, protocol.joint_speed, protocol.joint_acceleration)
+        return trapezoid_time(dist, protocol.joint_speed, protocol.joint_acceleration)
     pose_a, pose_b = np.asarray(pose_a, float), np.asarray(pose_b, float)
     lin = np.linalg.norm(pose_b[..., :3] - pose_a[..., :3], axis=-1)
     ra = Rotation.from_rotvec(pose_a.reshape(-1, 6)[:, 3:]).as_matrix().reshape(*pose_a.shape[:-1], 3, 3)
     rb = Rotation.from_rotvec(pose_b.reshape(-1, 6)[:, 3:]).as_matrix().reshape(*pose_b.shape[:-1], 3, 3)
     theta = _rotation_angle(ra, rb)
     v, a, k = protocol.linear_speed, protocol.linear_acceleration, MOVEL_ANGULAR_PER_LINEAR
-    return np.maximum(_trapezoid_time(lin, v, a), _trapezoid_time(theta, k * v, k * a))
+    return np.maximum(trapezoid_time(lin, v, a), trapezoid_time(theta, k * v, k * a))
 
 
 def estimate_duration(tcp_poses, q, protocol: ProtocolConfig, *, start_pose=None, start_q=None) -> float:
