@@ -169,10 +169,6 @@ class Amplitudes:
         """(n_acq,) strongest linear-array channel."""
         return self.linear.max(axis=1)
 
-    @property
-    def convex_peak(self) -> np.ndarray | None:
-        return None if self.convex is None else self.convex.max(axis=1)
-
 
 def amplitude_model(source_in_image_mm, config: Config, source_axis_in_image=None) -> Amplitudes:
     """Noise-free peak amplitude per element of each array for sources (n_acq, 3) mm in the image frame.

@@ -24,7 +24,7 @@ import numpy as np
 from gymnasium import spaces
 from scipy.spatial.transform import Rotation
 
-from mapcal.calibration.geometry import pose_to_transform, transform_to_pose
+from mapcal.calibration.geometry import pose_to_transform_m, transform_m_to_pose
 from mapcal.config import Config
 from mapcal.acoustics.segmentation import segment
 
@@ -91,23 +91,23 @@ class UR5TRUSEnv(gym.Env):
         self.arm.reset()
         image_to_base = self.arm.true_image_to_base_mm()
         offset_image = self.np_random.uniform(-1, 1, 3) * self.start_jitter_mm
-        start = pose_to_transform(self.arm.get_actual_tcp_pose(), translation_scale=1.0)
+        start = pose_to_transform_m(self.arm.get_actual_tcp_pose())
         start[:3, 3] += image_to_base[:3, :3] @ offset_image * 1e-3
-        self.arm.move_l(transform_to_pose(start, translation_scale=1.0))
+        self.arm.move_l(transform_m_to_pose(start))
         self._steps = 0
         observation, _ = self._observe()
         return observation, self._info()
 
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
-        current = pose_to_transform(self.arm.get_actual_tcp_pose(), translation_scale=1.0)
+        current = pose_to_transform_m(self.arm.get_actual_tcp_pose())
         delta = np.eye(4)
         delta[:3, :3] = Rotation.from_rotvec(np.radians(action[3:] * self.max_step_deg)).as_matrix()
         delta[:3, 3] = action[:3] * self.max_step_mm * 1e-3
         self._steps += 1
         stopped = False
         try:
-            self.arm.move_l(transform_to_pose(current @ delta, translation_scale=1.0))
+            self.arm.move_l(transform_m_to_pose(current @ delta))
         except ProtectiveStop:
             stopped = True
         observation, _ = self._observe()

@@ -13,11 +13,6 @@ from mapcal.kinematics import fk_dh
 _PRIMITIVES = {2: "spheres", 3: "capsules", 5: "cylinders", 6: "boxes", 0: "planes"}
 
 
-def _transform(xmat, xpos) -> np.ndarray:
-    """4x4 from MuJoCo's flattened rotation matrix (9,) and position (3,)."""
-    return make_transform(np.asarray(xmat).reshape(3, 3), np.asarray(xpos))
-
-
 def _rgba(c) -> np.ndarray:
     return (np.clip(np.asarray(c, float), 0, 1) * 255).round().astype(np.uint8)
 
@@ -54,9 +49,9 @@ class MujocoLinks:
         for b in self.moving:
             j = order[int(model.body_jntadr[b])]
             self._frame.append(j + 1)
-            offsets.append(np.linalg.inv(F[j + 1]) @ _transform(data.xmat[b], data.xpos[b]))
+            offsets.append(np.linalg.inv(F[j + 1]) @ make_transform(data.xmat[b].reshape(3, 3), data.xpos[b]))
         site = model.site(flange_site).id
-        tcp = _transform(data.site_xmat[site], data.site_xpos[site]) @ np.asarray(tcp_in_flange, float)
+        tcp = make_transform(data.site_xmat[site].reshape(3, 3), data.site_xpos[site]) @ np.asarray(tcp_in_flange, float)
         self._frame.append(6)
         offsets.append(np.linalg.inv(F[6]) @ tcp)
         self._offsets = np.array(offsets)

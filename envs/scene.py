@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 from dm_control import mjcf  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
+from mapcal.calibration.geometry import pose_to_transform_m, quat_wxyz, rotvec_to_transform, transform_mm_to_m  # noqa: E402
 from mapcal.config import Config, ProbeConfig, RigConfig, SimulationConfig  # noqa: E402
 from mapcal.probe import cad_image_to_tcp_mm  # noqa: E402,F401 (the one nominal X)
 
@@ -36,29 +37,9 @@ ARM_ACTUATORS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2",
 CAMERAS = ("rig", "tank", "side")
 
 
-# ------------------------------------------------------------------------------------------ small transforms
-def pose_to_matrix(pos, rotvec) -> np.ndarray:
-    """4x4 from a translation and a rotation vector (rad)."""
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(np.asarray(rotvec, float)).as_matrix()
-    T[:3, 3] = pos
-    return T
-
-
-def _quat_wxyz(R: np.ndarray) -> np.ndarray:
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    return np.array([w, x, y, z])
-
-
-def _mm_to_m(T_mm: np.ndarray) -> np.ndarray:
-    T = np.array(T_mm, float)
-    T[:3, 3] *= 1e-3
-    return T
-
-
 def tcp_in_flange(rig: RigConfig) -> np.ndarray:
     """The TCP pose in the flange frame (ur_rtde setTcp), 4x4, metres."""
-    return pose_to_matrix(rig.tcp_offset[:3], rig.tcp_offset[3:])
+    return pose_to_transform_m(rig.tcp_offset)
 
 
 def random_mount_error(rng: np.random.Generator, sim: SimulationConfig) -> np.ndarray:
@@ -69,7 +50,7 @@ def random_mount_error(rng: np.random.Generator, sim: SimulationConfig) -> np.nd
         return v / np.linalg.norm(v)
     t = unit() * rng.uniform(*sim.mount_error_mm)
     r = unit() * np.deg2rad(rng.uniform(*sim.mount_error_deg))
-    return pose_to_matrix(t, r)
+    return rotvec_to_transform(r, t)
 
 
 # ---------------------------------------------------------------------------------------------------- scene
@@ -153,7 +134,7 @@ def _array_sites(probe_model, probe_cfg: ProbeConfig, S_m: np.ndarray) -> None:
         T = S_m @ T_img
         el = probe_model.find(kind, name)
         el.pos = T[:3, 3]
-        el.quat = _quat_wxyz(T[:3, :3])
+        el.quat = quat_wxyz(T[:3, :3])
         if size is not None:
             el.size = size
     put("site", "image", np.eye(4))
@@ -234,7 +215,7 @@ def _add_environment(root, rig: RigConfig) -> None:
                   material="steel")
     stand.add("geom", name="post_foot", type="cylinder", size=[3 * pr, 0.002], pos=[0, 0, 0.002],
               material="steel")
-    q = _quat_wxyz(R)
+    q = quat_wxyz(R)
     stand.add("geom", name="element_holder", type="cylinder", size=[holder_r, holder_half],
               pos=holder_c - [holder_c[0], holder_c[1], cz], quat=q, material="steel")
     stand.add("geom", name="element_disc", type="cylinder", size=[5e-4, 1e-4],
@@ -272,9 +253,9 @@ def build_scene(config: Config | None = None, mount_error: np.ndarray | None = N
 
     cad = cad_image_to_tcp_mm(rig)
     T_ft = tcp_in_flange(rig)
-    S = T_ft @ _mm_to_m(cad)  # CAD image pose in the flange frame, metres
+    S = T_ft @ transform_mm_to_m(cad)  # CAD image pose in the flange frame, metres
     _array_sites(probe, config.probe, S)
-    M = S @ _mm_to_m(E) @ np.linalg.inv(S)  # probe root in the flange frame
+    M = S @ transform_mm_to_m(E) @ np.linalg.inv(S)  # probe root in the flange frame
     flange = arm.find("site", "flange")
     mount = arm.find("site", "attachment_site")
     T_f = np.eye(4)
@@ -283,7 +264,7 @@ def build_scene(config: Config | None = None, mount_error: np.ndarray | None = N
         T_f[:3, :3] = Rotation.from_quat(np.roll(flange.quat, -1)).as_matrix()
     T_mount = T_f @ M
     mount.pos = T_mount[:3, 3]
-    mount.quat = _quat_wxyz(T_mount[:3, :3])
+    mount.quat = quat_wxyz(T_mount[:3, :3])
     mount.attach(probe)
 
     home_q = np.asarray(rig.home_q, float)

@@ -72,13 +72,13 @@ def run_condition(args):
         groups, a_paper = image_poses(obs, cfg, "chain")
         t_paper_poses = time.perf_counter() - t0
         record("paper pipeline (Arun/invariants chain + Tsai)",
-               lambda: handeye.solve_handeye_poses(groups.base_to_tcp, a_paper, "tsai"), t_paper_poses)
+               lambda: handeye.solve_handeye_poses(groups.tcp_to_base, a_paper, "tsai"), t_paper_poses)
         t0 = time.perf_counter()
         groups, a = image_poses(obs, cfg, "star")
         t_poses = time.perf_counter() - t0
         for method in handeye.METHODS:
-            record(f"AX=XB {method} (mapcal)", lambda m=method: handeye.solve_handeye_poses(groups.base_to_tcp, a, m), t_poses)
-            record(f"AX=XB {method} (OpenCV)", lambda m=method: handeye.opencv_handeye(groups.base_to_tcp, a, m), t_poses)
+            record(f"AX=XB {method} (mapcal)", lambda m=method: handeye.solve_handeye_poses(groups.tcp_to_base, a, m), t_poses)
+            record(f"AX=XB {method} (OpenCV)", lambda m=method: handeye.opencv_handeye(groups.tcp_to_base, a, m), t_poses)
     summary = {}
     for name, vals in rows.items():
         if name.endswith(":failures"):

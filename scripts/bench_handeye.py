@@ -30,7 +30,7 @@ CV_FLAGS = {"tsai": "CALIB_HAND_EYE_TSAI", "park": "CALIB_HAND_EYE_PARK", "horau
 
 
 def grid_data(n_poses: int, rng: np.random.Generator, rot_noise_deg: float = 0.1, trans_noise_mm: float = 0.2):
-    """(base_to_tcp (n, 4, 4), image_to_phantom (n, 4, 4), X (4, 4)), all mm."""
+    """(tcp_to_base (n, 4, 4), image_to_phantom (n, 4, 4), X (4, 4)), all mm."""
     ang = np.arange(-10.0, 10.1, 5.0)
     ax, ay, az = np.meshgrid(ang, ang, ang, indexing="ij")
     rot = Rotation.from_euler("XYZ", np.stack([ax.ravel(), ay.ravel(), az.ravel()], 1), degrees=True).as_matrix()

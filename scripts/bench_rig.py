@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 
 from envs.arm import SimulatedArm  # noqa: E402
 from envs.scene import build_scene  # noqa: E402
-from mapcal.calibration.geometry import pose_to_transform, rotation_angle_deg, transform_to_pose  # noqa: E402
+from mapcal.calibration.geometry import pose_to_transform, pose_to_transform_m, rotation_angle_deg, transform_to_pose  # noqa: E402
 from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm  # noqa: E402
 from mapcal.config import Config  # noqa: E402
 
@@ -51,8 +51,8 @@ def bench_ik(arm: SimulatedArm, poses: np.ndarray) -> dict:
         t0 = time.perf_counter()
         q = arm.inverse_kinematics(p, home)
         times.append(time.perf_counter() - t0)
-        A = pose_to_transform(arm.forward_kinematics(q), translation_scale=1.0)
-        B = pose_to_transform(p, translation_scale=1.0)
+        A = pose_to_transform_m(arm.forward_kinematics(q))
+        B = pose_to_transform_m(p)
         res_m.append(np.linalg.norm(A[:3, 3] - B[:3, 3]))
         res_rad.append(np.radians(rotation_angle_deg(A[:3, :3], B[:3, :3])))
     t = np.array(times) * 1e3
@@ -85,8 +85,8 @@ def bench_motion(config: Config, scene, poses: np.ndarray, timestep: float | Non
             target = pose.copy()
             target[:3] += off
             timed_move_l(target)
-            A = pose_to_transform(arm.true_tcp_pose(), translation_scale=1.0)
-            B = pose_to_transform(target, translation_scale=1.0)
+            A = pose_to_transform_m(arm.true_tcp_pose())
+            B = pose_to_transform_m(target)
             worst_mm = max(worst_mm, 1e3 * np.linalg.norm(A[:3, 3] - B[:3, 3]))
             worst_deg = max(worst_deg, float(rotation_angle_deg(A[:3, :3], B[:3, :3])))
     wall_l, sim_l = wall, arm.sim_time_s - sim0

@@ -28,7 +28,7 @@ def _dataset(seed, array, poses="grid", noise=None, **kw):
 def _all_midplane(obs: Observations, truth) -> Observations:
     """The BXp protocol with a linear array: a midplane search before every acquisition, i.e. each TCP moved
     along the image's elevation axis until the element is in plane (still pure translations per group)."""
-    b = obs.base_to_tcp_mm.copy()
+    b = obs.tcp_to_base_mm.copy()
     b[:, :3, 3] += np.einsum("nij,j->ni", b[:, :3, :3], truth.image_to_tcp[:3, 2]) * truth.image_mm[:, 2:3]
     image = apply(invert(b @ truth.image_to_tcp), truth.element_in_base_mm)
     assert np.abs(image[:, 2]).max() < 1e-9

@@ -1,4 +1,4 @@
-"""`mapcal calibrate` through the installed console script: good input gives the interfaces.md JSON, every
+"""`mapcal calibrate` through the installed console script: good input gives the docs/formats.md JSON, every
 kind of bad input exit status 2 and a one-line message."""
 
 import json

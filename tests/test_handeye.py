@@ -31,7 +31,7 @@ def grid_orientations() -> np.ndarray:
 
 
 def grid_poses(pivot_mm=(0.0, 10.0, 180.0), rng=None, jitter_mm=0.0) -> np.ndarray:
-    """base_to_tcp (125, 4, 4): the grid orientations about a pivot point given in TCP coordinates (so the TCP
+    """tcp_to_base (125, 4, 4): the grid orientations about a pivot point given in TCP coordinates (so the TCP
     translates as it turns, as when the probe looks at a fixed phantom); ``pivot_mm=0``: rotations about the TCP."""
     p = np.broadcast_to(np.asarray(pivot_mm, dtype=float), (3,))
     out = REFERENCE @ make_transform(np.eye(3), p) @ make_transform(grid_orientations(), np.zeros(3))
@@ -71,9 +71,9 @@ def large_x(rng) -> np.ndarray:
     return make_transform(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-200, 200, 3))
 
 
-def images(base_to_tcp, x, rng=None, rot_deg=0.0, trans_mm=0.0) -> np.ndarray:
-    """image_to_phantom = T_const @ base_to_tcp @ X, optionally perturbed in the image frame."""
-    a = PHANTOM_TO_BASE_INV @ base_to_tcp @ x
+def images(tcp_to_base, x, rng=None, rot_deg=0.0, trans_mm=0.0) -> np.ndarray:
+    """image_to_phantom = T_const @ tcp_to_base @ X, optionally perturbed in the image frame."""
+    a = PHANTOM_TO_BASE_INV @ tcp_to_base @ x
     if rng is not None:
         noise = make_transform(
             Rotation.from_rotvec(rng.normal(scale=np.radians(rot_deg), size=(len(a), 3))).as_matrix(),
@@ -89,12 +89,12 @@ def err(estimate, truth) -> tuple[float, float]:
     return float(np.radians(deg)), mm
 
 
-def opencv_pairs(base_to_tcp, image_to_phantom, method: str) -> np.ndarray:
+def opencv_pairs(tcp_to_base, image_to_phantom, method: str) -> np.ndarray:
     """The pairs cv2.calibrateHandEye uses: (j, i) for i < j (its Hg[j]^-1 Hg[i]); for Tsai only those with
     0.3 <= 2 sin(theta/2) <= 1.7 on both sides (OpenCV >= 4.10)."""
-    pairs = he.pose_pairs(len(base_to_tcp))[:, ::-1]
+    pairs = he.pose_pairs(len(tcp_to_base))[:, ::-1]
     if method == "tsai":
-        tcp, img = he.relative_motions(base_to_tcp, image_to_phantom, pairs)
+        tcp, img = he.relative_motions(tcp_to_base, image_to_phantom, pairs)
         keep = np.ones(len(pairs), dtype=bool)
         for motion in (tcp, img):
             p = 2 * np.sin(Rotation.from_matrix(motion[:, :3, :3]).magnitude() / 2)
@@ -404,7 +404,7 @@ def test_property_base_and_phantom_frame_invariance(g, h, seed):
 @settings(max_examples=25, deadline=None)
 @given(y=st.tuples(rotvecs, translations), seed=seeds)
 def test_property_tcp_frame_equivariance(y, seed):
-    """Redefining the TCP (base_to_tcp @ Y) turns X into Y^-1 X exactly, noise or not, for the bi-invariant
+    """Redefining the TCP (tcp_to_base @ Y) turns X into Y^-1 X exactly, noise or not, for the bi-invariant
     methods (Park, Horaud, Andreff); Tsai's and Daniilidis' linearisations are not bi-invariant."""
     rng = np.random.default_rng(seed)
     b = grid_poses(rng=rng, jitter_mm=2.0)[rng.choice(125, 15, replace=False)]

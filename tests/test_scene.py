@@ -12,7 +12,8 @@ import pytest  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from mapcal.kinematics import fk_dh  # noqa: E402
-from envs.scene import ROBOT_FILES, build_scene, collisions, pose_to_matrix, render  # noqa: E402
+from envs.scene import ROBOT_FILES, build_scene, collisions, render  # noqa: E402
+from mapcal.calibration.geometry import pose_to_transform_m, rotvec_to_transform  # noqa: E402
 from mapcal.config import Config, RigConfig  # noqa: E402
 
 UR5E_HOME = (2.847593, -1.624783, 2.009746, -1.955759, -1.570796, -1.864796)
@@ -64,7 +65,7 @@ def test_dh_zero_pose_is_urs_documented_zero():
     assert fk_dh(np.zeros((3, 2, 6)), "ur5e", all_frames=True).shape == (3, 2, 7, 4, 4)
 
 
-MOUNT_ERROR = pose_to_matrix([3.0, -2.0, 4.0], np.deg2rad([2.0, -3.0, 1.5]))
+MOUNT_ERROR = rotvec_to_transform(np.deg2rad([2.0, -3.0, 1.5]), [3.0, -2.0, 4.0])  # mm
 
 
 @pytest.mark.parametrize("robot,mount_error", [("ur5", None), ("ur5e", None), ("ur5", MOUNT_ERROR)])
@@ -87,7 +88,7 @@ def test_true_image_to_tcp_is_cad_times_mount_error():
     tcp = (0.001, -0.002, 0.01, 0.0, 0.0, 0.3)
     scene = build_scene(_config("ur5", tcp_offset=tcp), MOUNT_ERROR)
     data = scene.make_data()
-    T_tcp = _site_T(data, scene.flange_site) @ pose_to_matrix(tcp[:3], tcp[3:])
+    T_tcp = _site_T(data, scene.flange_site) @ pose_to_transform_m(tcp)
     T = np.linalg.inv(T_tcp) @ _site_T(data, scene.image_site)
     T[:3, 3] *= 1e3
     np.testing.assert_allclose(T, scene.cad_image_to_tcp_mm @ MOUNT_ERROR, atol=1e-9)

@@ -549,12 +549,6 @@ class SimulatedArm:
         return self._motion
 
     # ------------------------------------------------------------------------------- servoJ / speedJ
-    @property
-    def remaining_s(self) -> float:
-        """Simulated time left in the running motion (profile and settle), s; 0 at rest."""
-        mo = self._motion
-        return 0.0 if mo is None or mo.done else (mo.n - mo.index) * self.dt
-
     def _set_point_velocity(self) -> np.ndarray:
         mo = self._motion
         return mo.qd[mo.index - 1].copy() if mo is not None and not mo.done and mo.index > 0 else np.zeros(6)

@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from envs.arm import JOINT_ACCEL_LIMIT, MotionLimitError, ProtectiveStop, SimulatedArm, UnreachableError
-from envs.scene import build_scene, pose_to_matrix
+from envs.scene import build_scene
+from mapcal.calibration.geometry import pose_to_transform_m, transform_m_to_pose
 from mapcal.config import Config
 
 # robot_mode (RTDE) / dashboard names
@@ -65,11 +66,6 @@ def parse_version(version: str | tuple) -> tuple[int, int, int, int]:
 def set_arm_tcp(arm: SimulatedArm, tcp_offset) -> None:
     """Set the arm's TCP (ur_rtde ``setTcp``: pose of the TCP in the flange frame, m + rotvec)."""
     arm.set_tcp(np.asarray(tcp_offset[:6], float))
-
-
-def _rotvec_of(T: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-    return Rotation.from_matrix(T[:3, :3]).as_rotvec()
 
 
 @dataclass(frozen=True)
@@ -567,9 +563,9 @@ class Controller:
         if self._prev_t is not None and t > self._prev_t:
             dt = t - self._prev_t
             speed[:3] = (pose[:3] - self._prev_pose[:3]) / dt
-            R0 = pose_to_matrix(self._prev_pose[:3], self._prev_pose[3:])
-            R1 = pose_to_matrix(pose[:3], pose[3:])
-            speed[3:] = _rotvec_of(R1 @ np.linalg.inv(R0)) / dt
+            R0 = pose_to_transform_m(self._prev_pose)
+            R1 = pose_to_transform_m(pose)
+            speed[3:] = transform_m_to_pose(R1 @ np.linalg.inv(R0))[3:] / dt
             tqd = (tq - self._prev_target) / dt
         self._prev_t, self._prev_pose, self._prev_target = t, pose, tq
         return dict(actual_q=tuple(q), actual_qd=tuple(arm.get_actual_qd()), target_q=tuple(tq), target_qd=tuple(tqd),

@@ -1,5 +1,5 @@
 """A DAQ emulator for the virtual controller: after every motion, one frame of both arrays' channel data from
-the simulated arm's state, written atomically into a folder (the interfaces.md NPZ format), as a lab's DAQ
+the simulated arm's state, written atomically into a folder (the docs/formats.md NPZ format), as a lab's DAQ
 program would for ``backend.receiver = "npz_dir"``. It also publishes the simulation's truth record there
 (``truth.json``), for evaluation only. The rig it reads is built by the composition root
 (mapcal.cli.rig.simulated_rig_with_daq)."""

@@ -1,6 +1,6 @@
 """Channel data: the one-way signals each array element receives from the active element (NPZ, no pickle).
 
-Keys (docs/acoustics.md, interfaces.md "Channel data"): ``rf`` (n_acq, n_el, n_s) int16 or float; ``fs`` Hz;
+Keys (docs/acoustics.md, docs/formats.md "Channel data"): ``rf`` (n_acq, n_el, n_s) int16 or float; ``fs`` Hz;
 ``t0`` s, scalar or (n_acq,), time of sample 0 after the source fired; ``sos`` m/s; ``elements_mm`` (n_el, 3)
 image frame; optional ``rf2`` (n_acq, n_el2, n_s2) + ``elements2_mm`` (n_el2, 3) for the second (convex) array;
 optional ``f0`` Hz and ``pulse`` (n_p,), the emitted waveform sampled at fs with its peak at index n_p // 2.

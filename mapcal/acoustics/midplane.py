@@ -18,6 +18,8 @@ from typing import Callable
 
 import numpy as np
 
+from mapcal.config import MidplaneConfig
+
 
 @dataclass
 class MidplaneResult:
@@ -111,7 +113,7 @@ def _coarse_centre(x, a, fraction, step):
     return _window_fit(x, a, float(x[k]), 1.5 * step)
 
 
-def midplane_search(acquire: Callable[[float], float], span_mm: float = 4.0, step_mm: float = 0.4, *,
+def midplane_search(acquire: Callable[[float], float], span_mm: float | None = None, step_mm: float | None = None, *,
                     refine: bool = True, refine_points: int = 9, fit_fraction: float = 0.3,
                     max_extensions: int = 2, max_acquisitions: int = 80) -> MidplaneResult:
     """Elevational offset (mm, relative to the start) of maximum amplitude.
@@ -127,7 +129,10 @@ def midplane_search(acquire: Callable[[float], float], span_mm: float = 4.0, ste
        concave or its vertex leaves the window).
 
     At most ``max_acquisitions`` calls of ``acquire``. ``ok`` False (offset NaN) when no amplitude was seen; the
-    samples are returned either way."""
+    samples are returned either way. ``span_mm`` / ``step_mm`` default to the config's ``[midplane]`` values."""
+    defaults = MidplaneConfig()
+    span_mm = defaults.span_mm if span_mm is None else span_mm
+    step_mm = defaults.step_mm if step_mm is None else step_mm
     if not (span_mm > 0 and step_mm > 0 and step_mm <= span_mm):
         raise ValueError("midplane_search needs span_mm > 0 and 0 < step_mm <= span_mm")
     xs: list[float] = []

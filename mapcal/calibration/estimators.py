@@ -45,7 +45,7 @@ def _base_aligned_solution(obs: Observations, cfg: CalibrationConfig):
     """X and c from the Base-aligned virtual phantom (closed form), from the ``registrable`` groups."""
     obs = registrable(obs)
     g = pose_groups(obs)
-    rot_b = g.base_to_tcp[:, :3, :3]
+    rot_b = g.tcp_to_base[:, :3, :3]
     weights = g.mask.astype(float)
     if not obs.is_linear:
         a = register_points(g.take(obs.image_mm), g.phantom_mm, weights, ids=g.ids)
@@ -65,7 +65,7 @@ def _base_aligned_solution(obs: Observations, cfg: CalibrationConfig):
         rot_x = np.column_stack([x_axis, y_axis, np.cross(x_axis, y_axis)])
     # translation: R_B t_X - c = A_t - t_B for every group (A* has the same translation as A)
     lhs = np.concatenate([rot_b, -np.broadcast_to(np.eye(3), rot_b.shape)], axis=2).reshape(-1, 6)
-    rhs = (a[:, :3, 3] - g.base_to_tcp[:, :3, 3]).reshape(-1)
+    rhs = (a[:, :3, 3] - g.tcp_to_base[:, :3, 3]).reshape(-1)
     sol = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
     return make_transform(rot_x, sol[:3]), sol[3:]
 
@@ -95,7 +95,7 @@ def _handeye_method(name: str, pairing: str = "star", label: str | None = None):
         from . import handeye
 
         groups, a = image_poses(obs, cfg, pairing)
-        x = handeye.solve_handeye_poses(groups.base_to_tcp, a, name, pairs="all")
+        x = handeye.solve_handeye_poses(groups.tcp_to_base, a, name, pairs="all")
         return _result(label or name, obs, cfg, x, used=registrable(obs))
 
     estimator.__name__ = label or name
@@ -119,7 +119,7 @@ def _as_in_plane(obs: Observations) -> Observations:
 def _linear_closed_form(rows: Observations) -> tuple[np.ndarray, np.ndarray]:
     """X (mm) and c from ``R_B R_X p + R_B t_X - c = -t_B`` solved linearly in (vec R_X, t_X, c) over rows with
     3-D image points, then R_X projected onto SO(3) and t_X, c solved again."""
-    b = rows.base_to_tcp_mm
+    b = rows.tcp_to_base_mm
     p, rb = rows.image_mm, b[:, :3, :3]
     ones = -np.broadcast_to(np.eye(3), rb.shape)
     lhs = np.concatenate([np.einsum("nij,nk->nijk", rb, p).reshape(len(p), 3, 9), rb, ones], axis=2).reshape(-1, 15)

@@ -74,7 +74,7 @@ def check_observations(obs: Observations, cfg: CalibrationConfig) -> None:
             "unobservable; add the midplane acquisition (elevation_mm = 0, axial_mm = range_mm)"
         )
     groups = pose_groups(obs)
-    rot = Rotation.from_matrix(groups.base_to_tcp[:, :3, :3])
+    rot = Rotation.from_matrix(groups.tcp_to_base[:, :3, :3])
     rel = (rot[0].inv() * rot).as_rotvec()  # relative rotations, TCP frame of group 0
     sv = np.linalg.svd(rel, compute_uv=False)
     if sv[0] < np.radians(0.5):
@@ -191,7 +191,7 @@ def unwhitened_residuals(obs: Observations, noise: NoiseModel, x, c) -> np.ndarr
 
 def fit_element(obs: Observations, noise: NoiseModel, image_to_tcp: np.ndarray) -> np.ndarray:
     """The element position (Base, mm) that best fits the rows given X (linear start, then the model)."""
-    b = obs.base_to_tcp_mm
+    b = obs.tcp_to_base_mm
     full = obs.full
     p = np.where(full[:, None], obs.image_mm, np.column_stack([obs.image_mm[:, 0], obs.range_mm, np.zeros(len(obs))]))
     start = apply(b @ image_to_tcp, p).mean(axis=0)
@@ -273,7 +273,7 @@ def image_poses(obs: Observations, cfg: CalibrationConfig, pairing: str = "star"
         sigma_lateral_mm=cfg.noise.lateral_mm, sigma_range_mm=cfg.noise.range_mm, ids=g.ids,
     )
     ref, ref_roll = _midplane_roll(obs, g, partial)
-    rolls = recover_rolls(partial, g.base_to_tcp, ref, ref_roll, pairing=pairing)
+    rolls = recover_rolls(partial, g.tcp_to_base, ref, ref_roll, pairing=pairing)
     return g, partial @ roll_transform(rolls)
 
 

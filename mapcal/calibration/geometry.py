@@ -1,6 +1,8 @@
 """Rigid-body geometry: ur_rtde poses, 4x4 transforms and screw invariants.
 
-Conventions (see README, "Frames and units"):
+Conventions (see README, "Frames and units"). Names say the unit of a transform's translation: ``_m``
+(metres, the robot side) or ``_mm`` (mm, the image side); ``pose_to_transform`` / ``transform_to_pose`` take it
+as ``translation_scale``.
 - a ur_rtde pose is ``[x, y, z, rx, ry, rz]``: metres and a rotation vector (rad) in the Base frame;
 - every 4x4 transform here is homogeneous and, unless a name says otherwise, its translation is in mm.
 
@@ -37,6 +39,51 @@ def transform_to_pose(transform: np.ndarray, *, translation_scale: float = M_TO_
     rotvec = Rotation.from_matrix(flat[:, :3, :3]).as_rotvec()
     out = np.concatenate([flat[:, :3, 3] / translation_scale, rotvec], axis=1)
     return out.reshape(*lead, 6)
+
+
+def pose_to_transform_m(pose: np.ndarray) -> np.ndarray:
+    """ur_rtde poses ``(..., 6)`` [m, rad rotvec] -> transforms ``(..., 4, 4)`` with the translation in metres."""
+    return pose_to_transform(pose, translation_scale=1.0)
+
+
+def pose_to_transform_mm(pose: np.ndarray) -> np.ndarray:
+    """ur_rtde poses ``(..., 6)`` [m, rad rotvec] -> transforms ``(..., 4, 4)`` with the translation in mm."""
+    return pose_to_transform(pose, translation_scale=M_TO_MM)
+
+
+def transform_m_to_pose(transform: np.ndarray) -> np.ndarray:
+    """Transforms ``(..., 4, 4)`` in metres -> ur_rtde poses ``(..., 6)`` [m, rad rotvec]."""
+    return transform_to_pose(transform, translation_scale=1.0)
+
+
+def transform_mm_to_pose(transform: np.ndarray) -> np.ndarray:
+    """Transforms ``(..., 4, 4)`` in mm -> ur_rtde poses ``(..., 6)`` [m, rad rotvec]."""
+    return transform_to_pose(transform, translation_scale=M_TO_MM)
+
+
+def transform_mm_to_m(transform: np.ndarray) -> np.ndarray:
+    """A copy of transforms ``(..., 4, 4)`` with the translation in mm rescaled to metres."""
+    out = np.array(transform, dtype=float)
+    out[..., :3, 3] *= 1e-3
+    return out
+
+
+def transform_m_to_mm(transform: np.ndarray) -> np.ndarray:
+    """A copy of transforms ``(..., 4, 4)`` with the translation in metres rescaled to mm."""
+    out = np.array(transform, dtype=float)
+    out[..., :3, 3] *= M_TO_MM
+    return out
+
+
+def rotvec_to_transform(rotvec: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """One 4x4 from a rotation vector (3,) rad and a translation (3,), kept in the unit it is given in."""
+    return make_transform(Rotation.from_rotvec(np.asarray(rotvec, dtype=float)).as_matrix(), translation)
+
+
+def quat_wxyz(rotation: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` -> unit quaternions ``(..., 4)`` scalar first (MuJoCo's order)."""
+    rotation = np.asarray(rotation, dtype=float)
+    return Rotation.from_matrix(rotation.reshape(-1, 3, 3)).as_quat(scalar_first=True).reshape(*rotation.shape[:-2], 4)
 
 
 def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:

@@ -1,10 +1,10 @@
 """Vectorised hand-eye (AX = XB) solvers for X = image_to_tcp (4x4, translation in mm).
 
-Convention. ``base_to_tcp[i]`` is T_base_tcp (maps TCP coordinates to Base) and ``image_to_phantom[i]`` is A_i
+Convention. ``tcp_to_base[i]`` is T_base_tcp (maps TCP coordinates to Base) and ``image_to_phantom[i]`` is A_i
 (maps image coordinates to the phantom frame, which is fixed in Base), both ``(N, 4, 4)`` with mm translations.
-The truth relation is ``image_to_phantom[i] = T_const @ base_to_tcp[i] @ X``. A pose pair ``(i, j)`` gives
+The truth relation is ``image_to_phantom[i] = T_const @ tcp_to_base[i] @ X``. A pose pair ``(i, j)`` gives
 
-    tcp_motion_ij   = inv(base_to_tcp[i]) @ base_to_tcp[j]          (TCP frame i <- TCP frame j)
+    tcp_motion_ij   = inv(tcp_to_base[i]) @ tcp_to_base[j]          (TCP frame i <- TCP frame j)
     image_motion_ij = inv(image_to_phantom[i]) @ image_to_phantom[j] (image frame i <- image frame j)
 
 and every solver here solves ``tcp_motion @ X = X @ image_motion`` in the least-squares sense of its method:
@@ -93,16 +93,16 @@ def _transforms(value, name: str) -> np.ndarray:
     return arr
 
 
-def relative_motions(base_to_tcp, image_to_phantom, pairs) -> tuple[np.ndarray, np.ndarray]:
+def relative_motions(tcp_to_base, image_to_phantom, pairs) -> tuple[np.ndarray, np.ndarray]:
     """Motions of pose pairs ``(P, 2)``: ``(tcp_motions, image_motions)``, each ``(P, 4, 4)``, mm.
 
-    ``tcp_motions[p] = inv(base_to_tcp[i]) @ base_to_tcp[j]`` and ``image_motions[p] = inv(image_to_phantom[i])
+    ``tcp_motions[p] = inv(tcp_to_base[i]) @ tcp_to_base[j]`` and ``image_motions[p] = inv(image_to_phantom[i])
     @ image_to_phantom[j]`` for ``(i, j) = pairs[p]``; they satisfy ``tcp_motion @ X = X @ image_motion``.
     """
-    b = _transforms(base_to_tcp, "base_to_tcp")
+    b = _transforms(tcp_to_base, "tcp_to_base")
     a = _transforms(image_to_phantom, "image_to_phantom")
     if len(a) != len(b):
-        raise InputError(f"base_to_tcp has {len(b)} poses but image_to_phantom has {len(a)}")
+        raise InputError(f"tcp_to_base has {len(b)} poses but image_to_phantom has {len(a)}")
     pairs = np.asarray(pairs)
     if pairs.size == 0:
         pairs = pairs.reshape(0, 2)
@@ -358,21 +358,21 @@ def solve_handeye(tcp_motions, image_motions, method: str) -> np.ndarray:
     return _SOLVERS[method](m)
 
 
-def solve_handeye_poses(base_to_tcp, image_to_phantom, method: str, pairs="all") -> np.ndarray:
+def solve_handeye_poses(tcp_to_base, image_to_phantom, method: str, pairs="all") -> np.ndarray:
     """X = image_to_tcp ``(4, 4)`` (mm) from absolute poses ``(N, 4, 4)`` (see the module docstring).
 
     ``pairs`` is a kind for ``pose_pairs`` (``"all"``, ``"consecutive"``) or explicit index pairs ``(P, 2)``.
     """
     if isinstance(pairs, str):
-        pairs = pose_pairs(len(np.asarray(base_to_tcp)), pairs)
-    tcp, image = relative_motions(base_to_tcp, image_to_phantom, pairs)
+        pairs = pose_pairs(len(np.asarray(tcp_to_base)), pairs)
+    tcp, image = relative_motions(tcp_to_base, image_to_phantom, pairs)
     return solve_handeye(tcp, image, method)
 
 
-def opencv_handeye(base_to_tcp, image_to_phantom, method: str) -> np.ndarray:
+def opencv_handeye(tcp_to_base, image_to_phantom, method: str) -> np.ndarray:
     """X = image_to_tcp ``(4, 4)`` (mm) from ``cv2.calibrateHandEye`` (tests and benchmarks only).
 
-    Mapping: gripper2base = ``base_to_tcp``, target2cam = ``inv(image_to_phantom)``, cam2gripper = X. OpenCV
+    Mapping: gripper2base = ``tcp_to_base``, target2cam = ``inv(image_to_phantom)``, cam2gripper = X. OpenCV
     logs an error and returns the identity when its Tsai keeps fewer than 2 pairs.
     """
     import cv2  # lazily: OpenCV is a test/benchmark dependency only
@@ -386,7 +386,7 @@ def opencv_handeye(base_to_tcp, image_to_phantom, method: str) -> np.ndarray:
     }
     if method not in flags:
         raise InputError(f"unknown hand-eye method {method!r}; choose one of {', '.join(METHODS)}")
-    b = _transforms(base_to_tcp, "base_to_tcp")
+    b = _transforms(tcp_to_base, "tcp_to_base")
     target2cam = invert(_transforms(image_to_phantom, "image_to_phantom"))
     rot, t = cv2.calibrateHandEye(
         list(b[:, :3, :3]), list(b[:, :3, 3]), list(target2cam[:, :3, :3]), list(target2cam[:, :3, 3]),

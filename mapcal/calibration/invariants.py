@@ -57,7 +57,7 @@ def _candidates(ref_to_partial, theta_b, d_b, n_keep=4):
 
 def recover_rolls(
     partial_image_to_phantom: np.ndarray,
-    base_to_tcp: np.ndarray,
+    tcp_to_base: np.ndarray,
     reference: int,
     reference_roll: float,
     *,
@@ -65,7 +65,7 @@ def recover_rolls(
 ) -> np.ndarray:
     """Rolls ``(G,)`` (rad) that complete the partial poses ``(G, 4, 4)`` given pose ``reference``'s roll.
 
-    base_to_tcp: (G, 4, 4) T_base_tcp of each pose group, mm.
+    tcp_to_base: (G, 4, 4) T_base_tcp of each pose group, mm.
     pairing "star" (mapcal): every pose against the reference, ties broken against the other poses.
     pairing "chain" (the paper's eq. 14): consecutive pairs i, i+1 outward from the reference, each taking
     the global minimum given its neighbour.
@@ -78,13 +78,13 @@ def recover_rolls(
         order = [(i, i - 1) for i in range(reference + 1, n)] + [(i, i + 1) for i in range(reference - 1, -1, -1)]
         for i, j in order:
             full_j = partial_image_to_phantom[j] @ roll_transform(rolls[j])
-            theta_b, d_b = screw_invariants(invert(base_to_tcp[j]) @ base_to_tcp[i])
+            theta_b, d_b = screw_invariants(invert(tcp_to_base[j]) @ tcp_to_base[i])
             cand, _ = _candidates(invert(full_j) @ partial_image_to_phantom[i], np.asarray(theta_b), np.asarray(d_b))
             rolls[i] = cand[0]
         return rolls
     if pairing != "star":
         raise ValueError(f"pairing must be 'star' or 'chain', not {pairing!r}")
-    theta_b, d_b = screw_invariants(invert(base_to_tcp[reference]) @ base_to_tcp)
+    theta_b, d_b = screw_invariants(invert(tcp_to_base[reference]) @ tcp_to_base)
     cand, cost = _candidates(invert(full_ref) @ partial_image_to_phantom, theta_b, d_b)
     best = cand[:, 0]
     # ambiguous: a second minimum nearly as good (or the motion so small that the invariants barely change)
@@ -93,7 +93,7 @@ def recover_rolls(
     settled = ~ambiguous
     settled_full = partial_image_to_phantom[settled] @ roll_transform(np.where(settled, best, 0.0)[settled])
     for i in np.flatnonzero(ambiguous):
-        theta_s, d_s = screw_invariants(invert(base_to_tcp[settled]) @ base_to_tcp[i])
+        theta_s, d_s = screw_invariants(invert(tcp_to_base[settled]) @ tcp_to_base[i])
         rel = invert(settled_full) @ partial_image_to_phantom[i]  # (S, 4, 4)
         total = _cost(rel, theta_s, d_s, np.broadcast_to(cand[i, :2], (len(rel), 2))).sum(axis=0)
         best[i] = cand[i, int(np.argmin(total))]

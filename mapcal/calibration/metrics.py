@@ -11,7 +11,7 @@ from .observations import Observations
 
 def reconstruct_in_base(obs: Observations, image_to_tcp: np.ndarray) -> np.ndarray:
     """(n, 3) Base positions (mm) of the rows' 3-D image points (rows without a 3-D point give NaN)."""
-    return apply(obs.base_to_tcp_mm @ image_to_tcp, obs.image_mm)
+    return apply(obs.tcp_to_base_mm @ image_to_tcp, obs.image_mm)
 
 
 def accuracy(points_in_base_mm: np.ndarray, truth_mm: np.ndarray) -> float:
@@ -25,13 +25,6 @@ def precision(points_in_base_mm: np.ndarray) -> float:
     """Paper eq. 17: ``|| sqrt(mean_i (B_i X p_i - mean)^2) ||`` (mm), the per-axis RMS spread's norm."""
     pts = points_in_base_mm[np.isfinite(points_in_base_mm).all(axis=1)]
     return float(np.linalg.norm(np.sqrt(((pts - pts.mean(axis=0)) ** 2).mean(axis=0))))
-
-
-def rms_error(points_in_base_mm: np.ndarray, truth_mm: np.ndarray) -> float:
-    """RMS distance (mm) of the reconstructed points from the truth."""
-    d = points_in_base_mm - truth_mm
-    d = d[np.isfinite(d).all(axis=1)]
-    return float(np.sqrt((d**2).sum(axis=1).mean()))
 
 
 def point_precision(obs: Observations, image_to_tcp: np.ndarray) -> dict[int, float]:

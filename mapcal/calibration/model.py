@@ -51,7 +51,7 @@ class MeasurementSet:
         value[:, 2] = np.where(full, obs.image_mm[:, 2], 0.0)
         sigma_z = np.where(midplane, noise.midplane_mm, noise.elevation_mm)
         weight[:, 2] = np.where(full, 1.0 / sigma_z, 0.0)
-        b = obs.base_to_tcp_mm
+        b = obs.tcp_to_base_mm
         return cls(np.nan_to_num(value), weight, uses_range, b[:, :3, :3], b[:, :3, 3])
 
 

@@ -99,7 +99,7 @@ class Observations:
         return self.full & (self.image_mm[:, 2] == 0.0) & (self.image_mm[:, 1] == self.range_mm)
 
     @property
-    def base_to_tcp_mm(self) -> np.ndarray:
+    def tcp_to_base_mm(self) -> np.ndarray:
         """(n, 4, 4) TCP-to-Base transforms ``T_base_tcp`` with the translation in mm."""
         return pose_to_transform(self.tcp_pose)
 
@@ -149,7 +149,7 @@ def _parse_cell(text: str, column: str, row: int) -> float:
 
 
 def read_observations_csv(path: str | os.PathLike) -> Observations:
-    """Read an observations table (interfaces.md). Raises InputError naming the problem."""
+    """Read an observations table (docs/formats.md). Raises InputError naming the problem."""
     path = input_file(path, "observations file")
     try:
         text = path.read_text(encoding="utf-8-sig")

@@ -45,15 +45,15 @@ def _roll_residuals(partial_i, partial_j, rolls_i, rolls_j, theta_b, d_b) -> np.
     return np.stack([theta_b - theta_a, d_b - d_a], axis=-1)
 
 
-def joint_rolls(partial_image_to_phantom: np.ndarray, base_to_tcp: np.ndarray, reference: int,
+def joint_rolls(partial_image_to_phantom: np.ndarray, tcp_to_base: np.ndarray, reference: int,
                 reference_roll: float, start_rolls: np.ndarray) -> np.ndarray:
     """Rolls ``(G,)`` (rad) of partial poses ``(G, 4, 4)`` fitted jointly over all pose pairs (the authors'
     ``funRecoverA_2invariants.m``); pose ``reference`` keeps ``reference_roll``; the others start at
-    ``start_rolls (G,)``. ``base_to_tcp``: (G, 4, 4) T_base_tcp, mm."""
+    ``start_rolls (G,)``. ``tcp_to_base``: (G, 4, 4) T_base_tcp, mm."""
     n = len(partial_image_to_phantom)
     pairs = pose_pairs(n, "all")
     i, j = pairs[:, 0], pairs[:, 1]
-    theta_b, d_b = screw_invariants(invert(base_to_tcp[i]) @ base_to_tcp[j])
+    theta_b, d_b = screw_invariants(invert(tcp_to_base[i]) @ tcp_to_base[j])
     free = np.delete(np.arange(n), reference)
     column = np.full(n, -1)
     column[free] = np.arange(len(free))
@@ -95,13 +95,13 @@ def _axxb_residuals(tcp_to_image: np.ndarray, image_motions: np.ndarray, tcp_mot
     return np.concatenate([euler, ay[:, :3, 3] - yb[:, :3, 3]], axis=1)
 
 
-def authors_axxb(base_to_tcp: np.ndarray, image_to_phantom: np.ndarray, start_image_to_tcp: np.ndarray) -> np.ndarray:
+def authors_axxb(tcp_to_base: np.ndarray, image_to_phantom: np.ndarray, start_image_to_tcp: np.ndarray) -> np.ndarray:
     """X = image_to_tcp (4, 4), mm, minimising the authors' ``funAXXB.m`` cost over all ordered pose pairs
     from ``start_image_to_tcp``. Poses ``(G, 4, 4)``: T_base_tcp and image_to_phantom, mm."""
-    n = len(base_to_tcp)
+    n = len(tcp_to_base)
     i, j = np.nonzero(~np.eye(n, dtype=bool))  # ordered pairs i != j, as the code loops
     image_motions = invert(image_to_phantom[i]) @ image_to_phantom[j]
-    tcp_motions = invert(base_to_tcp[i]) @ base_to_tcp[j]
+    tcp_motions = invert(tcp_to_base[i]) @ tcp_to_base[j]
     y0 = invert(start_image_to_tcp)
 
     def tcp_to_image(v):
@@ -131,10 +131,10 @@ def paper_code_poses(obs, cfg, roll_start: Callable | None = None):
     )
     ref, ref_roll = est._midplane_roll(obs, g, partial)
     if roll_start is None:
-        start = recover_rolls(partial, g.base_to_tcp, ref, ref_roll, pairing="star")
+        start = recover_rolls(partial, g.tcp_to_base, ref, ref_roll, pairing="star")
     else:
         start = np.asarray(roll_start(g, partial), dtype=float)
-    rolls = joint_rolls(partial, g.base_to_tcp, ref, ref_roll, start)
+    rolls = joint_rolls(partial, g.tcp_to_base, ref, ref_roll, start)
     return g, partial @ roll_transform(rolls)
 
 
@@ -146,6 +146,6 @@ def paper_code(obs, cfg, roll_start: Callable | None = None):
 
     est.check_observations(obs, cfg)
     groups, a = paper_code_poses(obs, cfg, roll_start)
-    x0 = solve_handeye_poses(groups.base_to_tcp, a, "tsai", pairs="all")
-    x = authors_axxb(groups.base_to_tcp, a, x0)
+    x0 = solve_handeye_poses(groups.tcp_to_base, a, "tsai", pairs="all")
+    x = authors_axxb(groups.tcp_to_base, a, x0)
     return est._result("paper-code", obs, cfg, x, used=est.registrable(obs))

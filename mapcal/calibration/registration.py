@@ -26,14 +26,14 @@ class PoseGroups:
     ids:          (G,) group ids, sorted
     rows:         (G, K) row index into the Observations, -1 where padded
     mask:         (G, K) bool, True where a row exists
-    base_to_tcp:  (G, 4, 4) T_base_tcp of each group's reference (first) acquisition, mm
+    tcp_to_base:  (G, 4, 4) T_base_tcp of each group's reference (first) acquisition, mm
     phantom_mm:   (G, K, 3) virtual phantom points in the phantom frame (Base axes), mm
     """
 
     ids: np.ndarray
     rows: np.ndarray
     mask: np.ndarray
-    base_to_tcp: np.ndarray
+    tcp_to_base: np.ndarray
     phantom_mm: np.ndarray
 
     def take(self, values: np.ndarray, fill=np.nan) -> np.ndarray:
@@ -52,9 +52,9 @@ def pose_groups(obs: Observations) -> PoseGroups:
     rows = np.full((len(ids), counts.max()), -1)
     rows[inverse, slot] = np.arange(len(obs))
     mask = rows >= 0
-    base_to_tcp = obs.base_to_tcp_mm
-    ref = base_to_tcp[rows[:, 0]]
-    t = base_to_tcp[np.maximum(rows, 0), :3, 3]
+    tcp_to_base = obs.tcp_to_base_mm
+    ref = tcp_to_base[rows[:, 0]]
+    t = tcp_to_base[np.maximum(rows, 0), :3, 3]
     phantom = -(t - ref[:, None, :3, 3])
     phantom[~mask] = 0.0
     return PoseGroups(ids, rows, mask, ref, phantom)

@@ -97,8 +97,8 @@ def simulate(
     x_p = apply(image_to_tcp, target)  # (G, 3): the first acquisition's element position in TCP, mm
     t_group = c - np.einsum("gij,gj->gi", rot_tcp, x_p)  # Base-frame TCP position of each group, mm
     t = t_group[:, None, :] + np.asarray(offsets_mm)[None, :, :]  # (G, K, 3)
-    base_to_tcp = make_transform(np.repeat(rot_tcp[:, None], n_points, axis=1), t)  # (G, K, 4, 4)
-    p_true = apply(invert(base_to_tcp @ image_to_tcp), c)  # (G, K, 3)
+    tcp_to_base = make_transform(np.repeat(rot_tcp[:, None], n_points, axis=1), t)  # (G, K, 4, 4)
+    p_true = apply(invert(tcp_to_base @ image_to_tcp), c)  # (G, K, 3)
     midplane_error = 0.0
     if array == "linear":
         # the midplane search moved group g0 along the image's elevation axis until point k0 was in plane;
@@ -107,12 +107,12 @@ def simulate(
         midplane_error = 0.0 if noise is None else float(rng.normal(scale=noise.midplane_mm))
         elevation_axis = rot_tcp[g0] @ image_to_tcp[:3, 2]
         t[g0] += (p_true[g0, k0, 2] - midplane_error) * elevation_axis
-        base_to_tcp = make_transform(np.repeat(rot_tcp[:, None], n_points, axis=1), t)
-        p_true = apply(invert(base_to_tcp @ image_to_tcp), c)
+        tcp_to_base = make_transform(np.repeat(rot_tcp[:, None], n_points, axis=1), t)
+        p_true = apply(invert(tcp_to_base @ image_to_tcp), c)
     pose_id = np.repeat(np.arange(n_groups), n_points)
     point_id = np.tile(np.arange(n_points), n_groups)
     p_true = p_true.reshape(-1, 3)
-    recorded = base_to_tcp.reshape(-1, 4, 4).copy()
+    recorded = tcp_to_base.reshape(-1, 4, 4).copy()
     if tcp_noise_mm or tcp_noise_deg:
         drot = Rotation.from_rotvec(rng.normal(scale=np.radians(tcp_noise_deg), size=(len(recorded), 3)))
         recorded[:, :3, :3] = drot.as_matrix() @ recorded[:, :3, :3]

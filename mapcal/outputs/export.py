@@ -2,7 +2,7 @@
 (``mapcal export``; conventions and their sources in docs/export.md).
 
 Frames. mapcal's image frame is in mm with its origin at the centre of the linear array's element row
-(interfaces.md). PLUS's Image frame is in pixels: (0, 0) is the centre of the first (top-left) pixel of the
+(docs/formats.md). PLUS's Image frame is in pixels: (0, 0) is the centre of the first (top-left) pixel of the
 MF-oriented image, x along columns, y along rows, z = x × y. PLUS's Probe frame is here the robot's TCP (the robot
 is the tracker), so PLUS's ImageToProbe = image_to_tcp · A, where A (:func:`pixel_to_image_mm`) maps pixels to
 mapcal image mm: the first pixel's position, the pixel spacing and the orientation's flips.
@@ -161,7 +161,7 @@ def to_itk_transform(to_parent_ras: np.ndarray) -> str:
 # ----------------------------------------------------------------------------------------- calibration file
 @dataclass(frozen=True)
 class Calibration:
-    """A calibration file (interfaces.md "Calibration file"): X (4, 4, mm), the residual RMS (mm, or None),
+    """A calibration file (docs/formats.md "Calibration file"): X (4, 4, mm), the residual RMS (mm, or None),
     its date (ISO, from the file's modification time), and where it came from."""
 
     image_to_tcp: np.ndarray

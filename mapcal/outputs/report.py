@@ -15,6 +15,7 @@ import io
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from mapcal.calibration.handeye import METHODS as HANDEYE_METHODS
 from mapcal.fileio import atomic_write_text
 
 LABELS = {"ml": "joint ML (mapcal default)", "paper": "AX=XB, the paper's pipeline", "bxp": "BXp, largest image spread",
@@ -24,7 +25,7 @@ LABELS = {"ml": "joint ML (mapcal default)", "paper": "AX=XB, the paper's pipeli
 def label(name: str) -> str:
     if name.startswith("bxp[") and name.endswith("]"):
         return f"BXp, point #{int(name[4:-1]) + 1}"
-    return LABELS.get(name, f"AX=XB {name}" if name in ("tsai", "park", "daniilidis", "horaud", "andreff") else name)
+    return LABELS.get(name, f"AX=XB {name}" if name in HANDEYE_METHODS else name)
 
 
 def matrix_sd(image_to_tcp: np.ndarray, covariance: np.ndarray) -> np.ndarray:

@@ -549,7 +549,7 @@ class RunDirectory:
         return [self._load(i, file, rf) for i, file in self._files()]
 
     def observations(self, include_failed: bool = False) -> "Observations":
-        """The observations table (interfaces.md) of the ok acquisitions, in index order: pose = group, point,
+        """The observations table (docs/formats.md) of the ok acquisitions, in index order: pose = group, point,
         TCP pose, image_mm (NaN where unknown), range_mm. ``include_failed`` also keeps the rows without an
         arrival (all-NaN image; not valid for the CSV table)."""
         from mapcal.calibration.observations import Observations  # scipy: only when needed
@@ -564,7 +564,7 @@ class RunDirectory:
         )
 
     def export_observations(self, path=None) -> Path:
-        """Write observations.csv (interfaces.md) of the ok acquisitions atomically, by default into the run
+        """Write observations.csv (docs/formats.md) of the ok acquisitions atomically, by default into the run
         directory (where ``mapcal calibrate RUN_DIR`` reads it). Returns its path."""
         obs = self.observations()
         if len(obs) == 0:

@@ -243,7 +243,7 @@ class RtdeArm:
 
 class NpzDirectoryReceiver:
     """Channel data written by another program (a lab's DAQ) into a folder, one NPZ per acquisition in the
-    interfaces.md format. ``acquire`` returns the next file in name order that appears after the previous one
+    docs/formats.md format. ``acquire`` returns the next file in name order that appears after the previous one
     (the writer should write to a temporary name and rename, as mapcal does); it waits ``timeout_s``."""
 
     def __init__(self, folder: str | Path, timeout_s: float = 10.0, poll_s: float = 0.02, latest: bool = False):

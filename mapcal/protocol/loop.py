@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from mapcal.acoustics.midplane import midplane_search
 from mapcal.acoustics.segmentation import segment
-from mapcal.calibration.geometry import apply, pose_to_transform, transform_to_pose
+from mapcal.calibration.geometry import apply, pose_to_transform_m, transform_m_to_pose
 from mapcal.config import Config
 from mapcal.errors import InputError
 from mapcal.outputs.recording import NullRecorder
@@ -71,7 +71,7 @@ def _search_at(rig: Rig, config: Config, start: np.ndarray) -> tuple[dict, np.nd
         return t
 
     def acquire(offset_mm: float) -> float:
-        rig.arm.move_l(transform_to_pose(target(offset_mm), translation_scale=1.0), proto.linear_speed, proto.linear_acceleration)
+        rig.arm.move_l(transform_m_to_pose(target(offset_mm)), proto.linear_speed, proto.linear_acceleration)
         data, seg = _measure(rig.receiver)
         amplitude = float(seg.amplitude[0]) if seg.ok[0] else 0.0
         rig.recorder.log_midplane_sample(rig.arm, offset_mm, amplitude, data, seg)
@@ -82,13 +82,13 @@ def _search_at(rig: Rig, config: Config, start: np.ndarray) -> tuple[dict, np.nd
         "ok": bool(result.ok), "offset_mm": result.offset_mm, "sd_mm": result.sd_mm, "width_mm": result.width_mm,
         "offsets_mm": result.offsets_mm.tolist(), "amplitudes": result.amplitudes.tolist(),
         "stage": result.stage.tolist(), "message": result.message,
-        "start_tcp_pose": transform_to_pose(start, translation_scale=1.0).tolist(),
+        "start_tcp_pose": transform_m_to_pose(start).tolist(),
     }
     if not result.ok:
         raise InputError(f"midplane search found no signal from the element ({result.message}); check that the "
                          "element is in front of the linear array at the home pose")
     corrected = target(result.offset_mm)
-    rig.arm.move_l(transform_to_pose(corrected, translation_scale=1.0), proto.linear_speed, proto.linear_acceleration)
+    rig.arm.move_l(transform_m_to_pose(corrected), proto.linear_speed, proto.linear_acceleration)
     _, seg = _measure(rig.receiver)
     if not seg.ok[0]:
         raise InputError("no arrival at the midplane pose; the element is out of the arrays' range")
@@ -109,25 +109,25 @@ def find_midplane(rig: Rig, config: Config, start_pose: np.ndarray) -> tuple[dic
     Returns the record for midplane.json, the reference TCP pose (m, rotvec) and the element's image position
     there (lateral, range, 0) in mm. ``midplane.extra_lateral_mm`` adds searches at those lateral offsets, whose
     midplane rows join the observations (beyond the paper, which needs one). InputError on no signal."""
-    record, corrected, seg = _search_at(rig, config, pose_to_transform(start_pose, translation_scale=1.0))
+    record, corrected, seg = _search_at(rig, config, pose_to_transform_m(start_pose))
     record["lateral_shift_mm"] = 0.0
     if config.probe.biplane:
         shift = float(seg.lateral_mm[0]) - float(config.probe.convex.centre_mm[0])
         record["lateral_shift_mm"] = shift
         corrected = _shift_lateral(corrected, config, shift)
-        rig.arm.move_l(transform_to_pose(corrected, translation_scale=1.0), config.protocol.linear_speed,
+        rig.arm.move_l(transform_m_to_pose(corrected), config.protocol.linear_speed,
                        config.protocol.linear_acceleration)
         _, seg = _measure(rig.receiver)
         if not seg.ok[0]:
             raise InputError("no arrival after centring the element on the second array's plane")
     element_image = np.array([seg.lateral_mm[0], seg.range_mm[0], 0.0])
-    record["corrected_tcp_pose"] = transform_to_pose(corrected, translation_scale=1.0).tolist()
+    record["corrected_tcp_pose"] = transform_m_to_pose(corrected).tolist()
     record["element_image_mm"] = element_image.tolist()
     rows = [_midplane_row(rig, seg)]
     extra = []
     for offset in config.midplane.extra_lateral_mm:
         rec, pose, seg = _search_at(rig, config, _shift_lateral(corrected, config, -offset))
-        extra.append({**rec, "tcp_pose": transform_to_pose(pose, translation_scale=1.0).tolist()})
+        extra.append({**rec, "tcp_pose": transform_m_to_pose(pose).tolist()})
         rows.append(_midplane_row(rig, seg))
     record["extra"] = extra
     record["rows"] = rows

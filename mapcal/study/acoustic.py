@@ -62,7 +62,7 @@ def acoustic_trial(spec: dict, cfg: StudyConfig) -> list[dict]:
                            noise=_truth_noise(config.simulation.noise.midplane_mm), array="linear",
                            reference_rotation=reference, target_image_mm=config.midplane.expected_element_image_mm,
                            target_spread_mm=TARGET_SPREAD_MM, midplane=(centre, 0))
-    image_rot = obs0.base_to_tcp_mm[:, :3, :3] @ x_true[:3, :3]  # image axes in Base, per acquisition
+    image_rot = obs0.tcp_to_base_mm[:, :3, :3] @ x_true[:3, :3]  # image axes in Base, per acquisition
     axis = np.asarray(rig.element_axis, float) / np.linalg.norm(rig.element_axis)
     m = _segment_all(truth.image_mm, np.einsum("nji,j->ni", image_rot, axis), config, rng)
     lat, ax, el, rng_mm, ok, is3d = m.T
@@ -81,7 +81,7 @@ def acoustic_trial(spec: dict, cfg: StudyConfig) -> list[dict]:
     cal, ev = split_poses(rng, groups, groups - groups // 2, groups // 2, keep=centre)
     obs_cal = obs.select_poses(cal)
     sel = np.isin(obs0.pose, ev) & (obs0.point == 0)
-    score = Scorer(x_true, truth.element_in_base_mm, obs0.base_to_tcp_mm[sel], truth.image_mm[sel])
+    score = Scorer(x_true, truth.element_in_base_mm, obs0.tcp_to_base_mm[sel], truth.image_mm[sel])
     ccfg = config.calibration
     rows = [_attempt(name, lambda name=name: calibrate(obs_cal, ccfg, name).image_to_tcp, score) for name in ACOUSTIC_METHODS]
     floor = cfg.noise_floor_mm

@@ -103,7 +103,7 @@ def true_rolls(truth_x: np.ndarray, element_mm: np.ndarray):
     """``roll_start`` for ``paper_code`` (evaluation only): the roll about image x that takes each group's
     partial pose to its true pose ``T(-c) T_base_tcp X``."""
     def start(groups, partial):
-        true = groups.base_to_tcp @ truth_x
+        true = groups.tcp_to_base @ truth_x
         true[:, :3, 3] -= element_mm
         rel = np.swapaxes(partial[:, :3, :3], 1, 2) @ true[:, :3, :3]
         return Rotation.from_matrix(rel).as_rotvec()[:, 0]
@@ -148,9 +148,9 @@ class Scorer:
     """Scores an estimate of X (4x4, mm) against the truth: eq. 16-17 on error-free evaluation points (Base, mm),
     X's rotation/translation error, and optionally Table 1's internal/external precision on measured rows."""
 
-    def __init__(self, truth_x, element_mm, eval_base_to_tcp=None, eval_image_mm=None, internal=None, external=None):
+    def __init__(self, truth_x, element_mm, eval_tcp_to_base=None, eval_image_mm=None, internal=None, external=None):
         self.truth_x, self.c = truth_x, np.asarray(element_mm, float)
-        self.b, self.p = eval_base_to_tcp, eval_image_mm
+        self.b, self.p = eval_tcp_to_base, eval_image_mm
         self.internal, self.external = internal, external  # Observations with measured 3-D rows, or None
 
     def __call__(self, x: np.ndarray, internal: Observations | None = None) -> dict:
@@ -245,7 +245,7 @@ def _fig7(spec: dict, cfg: StudyConfig) -> list[dict]:
     ccfg = calibration_config(cfg, noise)
     obs_cal, obs_cal_ml = obs.select_poses(cal), obs_ml.select_poses(cal)
     m = np.isin(obs.pose, ev)
-    score = Scorer(x_true, truth.element_in_base_mm, obs.base_to_tcp_mm[m], truth.image_mm[m])
+    score = Scorer(x_true, truth.element_in_base_mm, obs.tcp_to_base_mm[m], truth.image_mm[m])
     rows = [_attempt("bxp", lambda: bxp_point(obs_cal, ccfg, 0).image_to_tcp, score),
             *_ml_rows(obs_cal, obs_cal_ml, ccfg, score, mean)]
     return rows + ([_bound_row(obs_cal, noise, score, bound_rng, cfg.bound_draws)] if dist == "normal" else [])
@@ -276,7 +276,7 @@ def _fig8(spec: dict, cfg: StudyConfig) -> list[dict]:
     ccfg = calibration_config(cfg, noise)
     obs_cal, obs_cal_ml = obs.select_poses(cal), obs_ml.select_poses(cal)
     m = np.isin(obs.pose, ev) & (obs.point == 0)
-    score = Scorer(x_true, truth.element_in_base_mm, obs.base_to_tcp_mm[m], truth.image_mm[m])
+    score = Scorer(x_true, truth.element_in_base_mm, obs.tcp_to_base_mm[m], truth.image_mm[m])
     rows = [_attempt(name, lambda name=name: calibrate(obs_cal, ccfg, name).image_to_tcp, score) for name in FIG8_METHODS]
     if seg > 0:  # evaluation only: the authors' start at the true rolls
         start = true_rolls(x_true, truth.element_in_base_mm)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mapcal.calibration.geometry import pose_to_transform
+from mapcal.calibration.geometry import pose_to_transform_m
 from mapcal.config import grpc_url
 
 from .images import _image_transform, _rgba, arrival_samples, envelope_image, image_overlays
@@ -355,7 +355,7 @@ class Recorder:
         group's translations from its first point (m)."""
         rr, rec = self.rr, self.rec
         self._flush(force=True)  # the midplane searches
-        T = pose_to_transform(plan.tcp_pose, translation_scale=1.0)  # (n, 4, 4), m
+        T = pose_to_transform_m(plan.tcp_pose)  # (n, 4, 4), m
         axial = np.einsum("nij,j->ni", T[:, :3, :3], self.cad[:3, 1]) * 0.015
         group = np.asarray(plan.group)
         hue = (group * 0.618) % 1.0
@@ -363,7 +363,7 @@ class Recorder:
         rec.log("world/plan/tcp", rr.Points3D(T[:, :3, 3], colors=colors, radii=rr.Radius.ui_points(2)), static=True)
         rec.log("world/plan/axial", rr.Arrows3D(origins=T[:, :3, 3], vectors=axial, colors=colors,
                                                 radii=rr.Radius.ui_points(0.5)), static=True)
-        ref = pose_to_transform(np.asarray(midplane["corrected_tcp_pose"], float), translation_scale=1.0)
+        ref = pose_to_transform_m(np.asarray(midplane["corrected_tcp_pose"], float))
         ref[:3, 3] *= 1e3
         element = (ref @ self.cad @ np.append(midplane["element_image_mm"], 1.0))[:3] * 1e-3
         for g in np.unique(group):
