@@ -1,4 +1,4 @@
-"""Benchmark of the simulated UR5 (envs/arm.py): IK solve time and simulated seconds per wall second.
+"""Benchmark of the simulated UR5 (envs/arm/): IK solve time and simulated seconds per wall second.
 
 - IK: median / p90 time of ``inverse_kinematics`` from home to each of the 125 protocol poses (image frame at
   home turned about its x, y, z axes, −10…10° in 5° steps, about the image origin), and the worst residual.

@@ -1,4 +1,4 @@
-"""The protocol plan (mapcal/plan.py): geometry of the 125 x N acquisitions, capture range, reachability, visiting
+"""The protocol plan (mapcal/protocol/plan.py): geometry of the 125 x N acquisitions, capture range, reachability, visiting
 order and its duration estimate, JSON round trip."""
 
 import json

@@ -1,7 +1,7 @@
 """The study's acoustic mode: the rehearsal's geometry, every image measurement from synthesised channel data.
 
 Covers the measurement chain (envs/acoustics.py: delays, spreading, attenuation, directivity, lens profile,
-noise, int16 sampling; mapcal/segmentation.py) on the geometric rehearsal's poses (CAD X with a seeded mount
+noise, int16 sampling; mapcal/acoustics/segmentation/) on the geometric rehearsal's poses (CAD X with a seeded mount
 error, the configured steps^3 grid and slab phantom, one midplane row at the centre orientation placed by a
 search off by ``simulation.noise.midplane_mm``). Not covered: the arm's motion and encoder errors, the midplane search itself
 (its error is drawn), temperature error. Acquisitions without an arrival are dropped, as a run drops them.

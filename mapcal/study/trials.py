@@ -16,7 +16,7 @@ docs/study/summary.md):
 - ``table1``: the experiment's 125-pose grid and 5 virtual points, dual (bi-plane) and mono (linear) arrays,
   calibration from 4 points, internal and external precision (the paper's Table 1);
 - ``acoustic``: as ``table1`` but every image measurement comes from synthesised channel data and mapcal's
-  segmentation (envs/acoustics.py, mapcal/segmentation.py).
+  segmentation (envs/acoustics.py, mapcal/acoustics/segmentation/).
 
 Segmentation errors are drawn N(0, s) (the paper's text) or U[0, s) (its authors' code), the cell's
 ``distribution``. U[0, s) has mean s/2: the joint ML is told it (its input has the known mean subtracted, its
