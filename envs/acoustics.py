@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import j1, modfresnelp, ndtri
 
-from mapcal.channel_data import ChannelData
+from mapcal.acoustics.channel_data import ChannelData
 from mapcal.config import Config
 from mapcal.medium import attenuation, speed_of_sound
 from mapcal.probe import ArrayGeometry, arrays
@@ -168,10 +168,6 @@ class Amplitudes:
     def linear_peak(self) -> np.ndarray:
         """(n_acq,) strongest linear-array channel."""
         return self.linear.max(axis=1)
-
-    @property
-    def convex_peak(self) -> np.ndarray | None:
-        return None if self.convex is None else self.convex.max(axis=1)
 
 
 def amplitude_model(source_in_image_mm, config: Config, source_axis_in_image=None) -> Amplitudes:

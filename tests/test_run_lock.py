@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from mapcal.dataset import RunDirectory
+from mapcal.protocol.dataset import RunDirectory
 
 pytestmark = pytest.mark.slow  # end-to-end: real processes, servers and runs
 

@@ -1,7 +1,7 @@
 """The study's acoustic mode: the rehearsal's geometry, every image measurement from synthesised channel data.
 
 Covers the measurement chain (envs/acoustics.py: delays, spreading, attenuation, directivity, lens profile,
-noise, int16 sampling; mapcal/segmentation.py) on the geometric rehearsal's poses (CAD X with a seeded mount
+noise, int16 sampling; mapcal/acoustics/segmentation/) on the geometric rehearsal's poses (CAD X with a seeded mount
 error, the configured steps^3 grid and slab phantom, one midplane row at the centre orientation placed by a
 search off by ``simulation.noise.midplane_mm``). Not covered: the arm's motion and encoder errors, the midplane search itself
 (its error is drawn), temperature error. Acquisitions without an arrival are dropped, as a run drops them.
@@ -30,7 +30,7 @@ CHUNK = 64  # acquisitions synthesised and segmented together (bounds memory: 64
 def _segment_all(image_mm: np.ndarray, axis_in_image: np.ndarray, config, rng):
     """Segmented (lateral, axial, elevation, range, ok, is3d) per acquisition from synthesised channel data."""
     from envs.acoustics import synthesize
-    from mapcal.segmentation import segment
+    from mapcal.acoustics.segmentation import segment
 
     parts = []
     for i in range(0, len(image_mm), CHUNK):
@@ -44,7 +44,7 @@ def acoustic_trial(spec: dict, cfg: StudyConfig) -> list[dict]:
     """Calibrate from segmented channel data; score against truth; the bound for Gaussian errors of the size the
     segmentation made here (truth-side RMS per axis)."""
     from envs.scene import random_mount_error
-    from mapcal.plan import layout_offsets_mm
+    from mapcal.protocol.plan import layout_offsets_mm
 
     rng, bound_rng = trial_rngs(spec)
     config = config_from_dict(spec["full_config"], "study config")
@@ -62,7 +62,7 @@ def acoustic_trial(spec: dict, cfg: StudyConfig) -> list[dict]:
                            noise=_truth_noise(config.simulation.noise.midplane_mm), array="linear",
                            reference_rotation=reference, target_image_mm=config.midplane.expected_element_image_mm,
                            target_spread_mm=TARGET_SPREAD_MM, midplane=(centre, 0))
-    image_rot = obs0.base_to_tcp_mm[:, :3, :3] @ x_true[:3, :3]  # image axes in Base, per acquisition
+    image_rot = obs0.tcp_to_base_mm[:, :3, :3] @ x_true[:3, :3]  # image axes in Base, per acquisition
     axis = np.asarray(rig.element_axis, float) / np.linalg.norm(rig.element_axis)
     m = _segment_all(truth.image_mm, np.einsum("nji,j->ni", image_rot, axis), config, rng)
     lat, ax, el, rng_mm, ok, is3d = m.T
@@ -81,7 +81,7 @@ def acoustic_trial(spec: dict, cfg: StudyConfig) -> list[dict]:
     cal, ev = split_poses(rng, groups, groups - groups // 2, groups // 2, keep=centre)
     obs_cal = obs.select_poses(cal)
     sel = np.isin(obs0.pose, ev) & (obs0.point == 0)
-    score = Scorer(x_true, truth.element_in_base_mm, obs0.base_to_tcp_mm[sel], truth.image_mm[sel])
+    score = Scorer(x_true, truth.element_in_base_mm, obs0.tcp_to_base_mm[sel], truth.image_mm[sel])
     ccfg = config.calibration
     rows = [_attempt(name, lambda name=name: calibrate(obs_cal, ccfg, name).image_to_tcp, score) for name in ACOUSTIC_METHODS]
     floor = cfg.noise_floor_mm

@@ -1,0 +1,241 @@
+"""The protocol loop: rig → midplane search → plan → acquisition loop → run directory → calibration.
+
+The same code drives the simulated rig and the physical one; the config's ``[backend]`` section is the only
+switch. Randomness is keyed by (seed, acquisition index), so a resumed run draws exactly what an uninterrupted
+one would have drawn.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from tqdm import tqdm
+
+from mapcal.acoustics.midplane import midplane_search
+from mapcal.acoustics.segmentation import segment
+from mapcal.calibration.geometry import apply, pose_to_transform_m, transform_m_to_pose
+from mapcal.config import Config
+from mapcal.errors import InputError
+from mapcal.outputs.recording import NullRecorder
+from mapcal.outputs.sequence import thumbnail
+from mapcal.probe import cad_image_to_tcp_mm
+from mapcal.protocol.backends import Arm, Receiver
+from mapcal.protocol.dataset import Acquisition, RunDirectory
+from mapcal.protocol.hardware import RigStopped, check_workspace
+from mapcal.protocol.plan import Plan, build_plan
+
+
+@dataclass
+class Rig:
+    """The backends of one run. ``check`` validates TCP targets (reachability, collisions) before any motion;
+    ``reseed`` keys the simulation's noise by acquisition; ``truth`` is the simulation's truth record;
+    ``recorder`` logs the run to rerun (mapcal.outputs.recording; a NullRecorder records nothing)."""
+
+    arm: Arm
+    receiver: Receiver
+    kind: str
+    check: Callable | None = None
+    reseed: Callable[[int], None] | None = None
+    truth: dict | None = None
+    stop_errors: tuple = (RigStopped,)
+    timers: dict = field(default_factory=lambda: dict.fromkeys(("motion", "acoustics", "segmentation", "recording"), 0.0))
+    recorder: object = field(default_factory=NullRecorder)
+    links: Callable[[], object] | None = None
+
+
+def _measure(receiver: Receiver):
+    data = receiver.acquire()
+    return data, segment(data)
+
+
+def reference_pose(rig: Rig, config: Config) -> np.ndarray:
+    """Move to home (joint move) and return the TCP pose the controller reports there."""
+    rig.arm.move_j(np.asarray(config.rig.home_q), config.protocol.joint_speed, config.protocol.joint_acceleration)
+    return rig.arm.get_actual_tcp_pose()
+
+
+def _search_at(rig: Rig, config: Config, start: np.ndarray) -> tuple[dict, np.ndarray, object]:
+    """One midplane search along the CAD image elevation axis from ``start`` (4x4, m). Returns its record,
+    the corrected pose (4x4, m) and the segmentation there. InputError when no signal is found."""
+    cad = cad_image_to_tcp_mm(config)
+    proto = config.protocol
+    axis = start[:3, :3] @ cad[:3, 2]  # image elevation axis in Base
+
+    def target(offset_mm: float) -> np.ndarray:
+        t = start.copy()
+        t[:3, 3] += axis * offset_mm * 1e-3
+        return t
+
+    def acquire(offset_mm: float) -> float:
+        rig.arm.move_l(transform_m_to_pose(target(offset_mm)), proto.linear_speed, proto.linear_acceleration)
+        data, seg = _measure(rig.receiver)
+        amplitude = float(seg.amplitude[0]) if seg.ok[0] else 0.0
+        rig.recorder.log_midplane_sample(rig.arm, offset_mm, amplitude, data, seg)
+        return amplitude
+
+    result = midplane_search(acquire, config.midplane.span_mm, config.midplane.step_mm)
+    record = {
+        "ok": bool(result.ok), "offset_mm": result.offset_mm, "sd_mm": result.sd_mm, "width_mm": result.width_mm,
+        "offsets_mm": result.offsets_mm.tolist(), "amplitudes": result.amplitudes.tolist(),
+        "stage": result.stage.tolist(), "message": result.message,
+        "start_tcp_pose": transform_m_to_pose(start).tolist(),
+    }
+    if not result.ok:
+        raise InputError(f"midplane search found no signal from the element ({result.message}); check that the "
+                         "element is in front of the linear array at the home pose")
+    corrected = target(result.offset_mm)
+    rig.arm.move_l(transform_m_to_pose(corrected), proto.linear_speed, proto.linear_acceleration)
+    _, seg = _measure(rig.receiver)
+    if not seg.ok[0]:
+        raise InputError("no arrival at the midplane pose; the element is out of the arrays' range")
+    return record, corrected, seg
+
+
+def _shift_lateral(pose: np.ndarray, config: Config, shift_mm: float) -> np.ndarray:
+    """``pose`` (4x4, m) translated by ``shift_mm`` along the CAD image lateral axis (a pure translation)."""
+    out = pose.copy()
+    out[:3, 3] += pose[:3, :3] @ cad_image_to_tcp_mm(config)[:3, 0] * shift_mm * 1e-3
+    return out
+
+
+def find_midplane(rig: Rig, config: Config, start_pose: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray]:
+    """The midplane search at ``start_pose`` (m, rotvec); for a bi-plane probe the element is then centred
+    laterally on the second array's plane (it sees the element only near there) by a pure translation.
+
+    Returns the record for midplane.json, the reference TCP pose (m, rotvec) and the element's image position
+    there (lateral, range, 0) in mm. ``midplane.extra_lateral_mm`` adds searches at those lateral offsets, whose
+    midplane rows join the observations (beyond the paper, which needs one). InputError on no signal."""
+    record, corrected, seg = _search_at(rig, config, pose_to_transform_m(start_pose))
+    record["lateral_shift_mm"] = 0.0
+    if config.probe.biplane:
+        shift = float(seg.lateral_mm[0]) - float(config.probe.convex.centre_mm[0])
+        record["lateral_shift_mm"] = shift
+        corrected = _shift_lateral(corrected, config, shift)
+        rig.arm.move_l(transform_m_to_pose(corrected), config.protocol.linear_speed,
+                       config.protocol.linear_acceleration)
+        _, seg = _measure(rig.receiver)
+        if not seg.ok[0]:
+            raise InputError("no arrival after centring the element on the second array's plane")
+    element_image = np.array([seg.lateral_mm[0], seg.range_mm[0], 0.0])
+    record["corrected_tcp_pose"] = transform_m_to_pose(corrected).tolist()
+    record["element_image_mm"] = element_image.tolist()
+    rows = [_midplane_row(rig, seg)]
+    extra = []
+    for offset in config.midplane.extra_lateral_mm:
+        rec, pose, seg = _search_at(rig, config, _shift_lateral(corrected, config, -offset))
+        extra.append({**rec, "tcp_pose": transform_m_to_pose(pose).tolist()})
+        rows.append(_midplane_row(rig, seg))
+    record["extra"] = extra
+    record["rows"] = rows
+    return record, np.asarray(record["corrected_tcp_pose"]), element_image
+
+
+def _midplane_row(rig: Rig, seg) -> dict:
+    """A midplane observation where a search left the arm: the element is in the midplane (elevation 0)."""
+    return {"tcp_pose": rig.arm.get_actual_tcp_pose().tolist(), "q": rig.arm.get_actual_q().tolist(),
+            "lateral_mm": float(seg.lateral_mm[0]), "range_mm": float(seg.range_mm[0])}
+
+
+def plan_run(rig: Rig, config: Config, corrected_pose: np.ndarray, element_image_mm: np.ndarray) -> Plan:
+    """The protocol plan around the midplane pose, checked (workspace, reachability, collisions) before any
+    acquisition motion."""
+    cad = cad_image_to_tcp_mm(config)
+    pivot_in_tcp_mm = apply(cad, element_image_mm)
+    plan = build_plan(config.protocol, corrected_pose, pivot_in_tcp_mm, cad, check=rig.check)
+    check_workspace(plan.tcp_pose, config.backend)
+    return plan
+
+
+def acquire_all(rig: Rig, config: Config, run: RunDirectory, plan: Plan, *, progress: bool = True) -> None:
+    """Acquire every planned acquisition not yet in ``run``, each written atomically as it is taken."""
+    done = set(run.completed().tolist())
+    pending = [i for i in range(len(plan.tcp_pose)) if i not in done]
+    proto = config.protocol
+    bar = tqdm(total=len(plan.tcp_pose), initial=len(done), desc="acquisitions", unit="acq",
+               disable=not progress, file=sys.stderr, dynamic_ncols=True)
+    n_ok = sum(1 for a in run.acquisitions(rf=False) if a.ok) if done else 0
+    snr = []
+    for i in pending:
+        if rig.reseed is not None:
+            rig.reseed(i)
+        t0 = time.perf_counter()
+        rig.arm.move_l(plan.tcp_pose[i], proto.linear_speed, proto.linear_acceleration)
+        tcp, q = rig.arm.get_actual_tcp_pose(), rig.arm.get_actual_q()
+        t1 = time.perf_counter()
+        data = rig.receiver.acquire()
+        t2 = time.perf_counter()
+        seg = segment(data)
+        t3 = time.perf_counter()
+        image = seg.position_mm()[0]
+        acq = Acquisition(
+            index=i, group=int(plan.group[i]), point=int(plan.point[i]), tcp_pose=tcp, q=q, image_mm=image,
+            range_mm=float(seg.range_mm[0]), amplitude=float(seg.amplitude[0]), snr_db=float(seg.snr_db[0]),
+            ok=bool(seg.ok[0]), time_s=float(getattr(rig.arm, "sim_time_s", time.time())),
+            rf=data.rf[0] if config.backend.save_raw else None,
+            rf2=data.rf2[0] if config.backend.save_raw and data.rf2 is not None else None,
+            thumbnail=thumbnail(data.rf[0], config.sequence.decimation, config.sequence.range_db)
+            if config.sequence.thumbnails else None,
+        )
+        run.record(acq)
+        timers = rig.timers
+        timers["motion"] += t1 - t0
+        timers["acoustics"] += t2 - t1
+        timers["segmentation"] += t3 - t2
+        timers["recording"] += time.perf_counter() - t3
+        rig.recorder.log_acquisition(acq, data, seg, rig.arm)
+        n_ok += acq.ok
+        if np.isfinite(acq.snr_db):
+            snr.append(acq.snr_db)
+        bar.set_postfix(found=f"{n_ok}/{bar.n + 1}", snr_db=f"{np.median(snr[-50:]):.1f}" if snr else "-", refresh=False)
+        bar.update(1)
+    bar.close()
+
+
+def interrupt_name(exc: KeyboardInterrupt) -> str:
+    """The signal a KeyboardInterrupt stands for: "SIGTERM", "SIGHUP" (mapcal.cli's handlers) or Ctrl-C."""
+    return str(exc.args[0]) if exc.args else "Ctrl-C"
+
+
+def execute(config: Config, run: RunDirectory, rig: Rig, *, progress: bool = True) -> Plan:
+    """Run (or resume) the protocol into ``run``: the midplane search and the plan are made once and stored;
+    then every missing acquisition. A stop of the rig, Ctrl-C, SIGTERM or SIGHUP stops the arm and ends the run
+    with status 'stopped' and RigStopped. The status stays 'running' at the end: the caller marks the run
+    'complete' once its last file is written."""
+    run.discard_temporary_files()
+    run.mark_complete("running")
+    try:
+        if (run.path / "midplane.json").exists():
+            midplane = run.read_json("midplane.json")
+        else:
+            start = reference_pose(rig, config)
+            midplane, corrected, element = find_midplane(rig, config, start)
+            run.write_json("midplane.json", midplane)
+        plan_doc = run.read_json("plan.json") if (run.path / "plan.json").exists() else None
+        if plan_doc:
+            plan = Plan.from_json(plan_doc)
+        else:
+            plan = plan_run(rig, config, np.asarray(midplane["corrected_tcp_pose"]), np.asarray(midplane["element_image_mm"]))
+            run.write_json("plan.json", plan.to_json())
+        rig.recorder.log_plan(plan, midplane)
+        acquire_all(rig, config, run, plan, progress=progress)
+    except rig.stop_errors as exc:
+        message = str(exc) if isinstance(exc, RigStopped) else f"protective stop: {exc}"
+        rig.arm.stop()
+        run.mark_complete("stopped", message)
+        raise RigStopped(message) from None
+    except KeyboardInterrupt as exc:  # Ctrl-C, and SIGTERM / SIGHUP (mapcal.cli turns them into this)
+        rig.arm.stop()  # first: the arm may be moving
+        message = f"interrupted by {interrupt_name(exc)}; the arm was stopped"
+        run.mark_complete("stopped", message)
+        raise RigStopped(message) from None
+    except InputError as exc:  # e.g. no signal in the midplane search: the run says why it stopped
+        rig.arm.stop()
+        run.mark_complete("stopped", str(exc))
+        raise
+    # 'complete' is written by the caller after the calibration and the report (the run's last files)
+    run.mark_complete("running", "every acquisition recorded; calibrating")
+    return plan
