@@ -37,7 +37,7 @@ for seed in range(n):
         c = r.covariance
         rows[m].append((rot, t, np.degrees(np.sqrt(np.trace(c[:3, :3]))), np.sqrt(np.trace(c[3:, 3:]))))
 print(f"{array}, 125-pose grid, 5 points (10 mm tetrahedron), sigma 0.5 mm, {n} draws")
-print(f"| method | RMS rotation error (°) | predicted SD (°) | ratio | RMS translation error (mm) | predicted SD (mm) | ratio | failed |")
+print("| method | RMS rotation error (°) | predicted SD (°) | ratio | RMS translation error (mm) | predicted SD (mm) | ratio | failed |")
 print("|---|---|---|---|---|---|---|---|")
 for m in methods:
     a = np.array(rows[m])

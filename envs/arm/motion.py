@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from envs.scene import collisions
 
 import numpy as np
 

@@ -21,7 +21,6 @@ departure from their joint fit, ``_result``) and raises
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -32,14 +31,12 @@ from mapcal.errors import InputError, Unobservable
 from .fit import (  # noqa: F401 (re-exported: callers import them from here)
     MIN_POSE_GROUPS, CalibrationResult, check_observations, fit_joint, unwhitened_residuals, fit_element, _departure, _result, registrable, image_poses, _midplane_roll,
 )
-from .geometry import apply, make_transform
+from .geometry import make_transform
 from .handeye import METHODS as HANDEYE_METHODS  # the AX=XB solvers, named once in handeye.py
-from .invariants import recover_rolls
-from .model import MeasurementSet, residuals, update
-from .observability import fisher_covariance, inverse_information, require_observable
+from .observability import require_observable
 from .observations import Observations, check_pure_translations
 from .paper_code import paper_code
-from .registration import pose_groups, register_partial, register_points, roll_from_midplane, roll_transform
+from .registration import pose_groups, register_partial, register_points, roll_transform
 
 def _base_aligned_solution(obs: Observations, cfg: CalibrationConfig):
     """X and c from the Base-aligned virtual phantom (closed form), from the ``registrable`` groups."""

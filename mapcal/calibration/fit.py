@@ -4,16 +4,15 @@ maximum-likelihood fit (``fit_joint``), the observability gate (``_result``) and
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mapcal.config import CalibrationConfig, NoiseModel
-from mapcal.errors import InputError, Unobservable
+from mapcal.errors import InputError
 
-from .geometry import apply, make_transform
+from .geometry import apply
 from .invariants import recover_rolls
 from .model import MeasurementSet, residuals, update
 from .observability import fisher_covariance, inverse_information, require_observable

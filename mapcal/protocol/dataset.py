@@ -19,12 +19,16 @@ import re
 import zipfile
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mapcal import __version__
 from mapcal.errors import InputError
 from mapcal.fileio import atomic_save_npz, atomic_write_json, atomic_write_text, load_npz
+
+if TYPE_CHECKING:  # imported where it is used (the table's module is not needed to record a run)
+    from mapcal.calibration.observations import Observations
 
 RUN_FORMAT = "mapcal.run/1"
 RUN_FORMAT_VERSION = 1
@@ -548,7 +552,7 @@ class RunDirectory:
         A damaged file raises InputError naming it; nothing is skipped."""
         return [self._load(i, file, rf) for i, file in self._files()]
 
-    def observations(self, include_failed: bool = False) -> "Observations":
+    def observations(self, include_failed: bool = False) -> Observations:
         """The observations table (docs/formats.md) of the ok acquisitions, in index order: pose = group, point,
         TCP pose, image_mm (NaN where unknown), range_mm. ``include_failed`` also keeps the rows without an
         arrival (all-NaN image; not valid for the CSV table)."""
