@@ -104,6 +104,15 @@ def set_cell(column: str, value: str, row: int = 1):
     return edit
 
 
+def drop_columns(*columns: str):
+    """An edit that removes the named columns (wherever they stand in the header) from every row."""
+    def edit(rows):
+        header = rows[0].split(",")
+        keep = [i for i, c in enumerate(header) if c not in columns]
+        return [",".join(row.split(",")[i] for i in keep) for row in rows]
+    return edit
+
+
 def toml(d: Path, text: str, name: str = "c.toml") -> Path:
     (d / name).write_text(text)
     return d / name
@@ -201,8 +210,7 @@ CASES = [
     ("config-study-range", lambda d: toml(d, "[study]\nlateral_range_mm = [10.0, 0.0]\n"),
      ["study", "--quick", "--config", "c.toml", "--out", "st"], "min <= max"),
     # ------------------------------------------------------------------------------------ observations CSV
-    ("csv-missing-column", lambda d: csv_table(d, lambda r: [",".join(x.split(",")[:-4]) for x in r][:1] +
-                                               [",".join(x.split(",")[:-4]) for x in r[1:]]),
+    ("csv-missing-column", lambda d: csv_table(d, drop_columns("lateral_mm", "axial_mm", "elevation_mm", "range_mm")),
      ["calibrate", "--observations", "obs.csv"], "lacks column(s) lateral_mm"),
     ("csv-text-cell", lambda d: csv_table(d, set_cell("tcp_x", "abc")), ["calibrate", "--observations", "obs.csv"],
      "is not a number"),

@@ -118,6 +118,9 @@ class _Worker:
                 aborted = f" (the ur_rtde client aborted with signal {-code}{why})" if code < 0 else ""
                 raise RigStopped(self.lost + aborted)
             if self.watch and now - self.alive_at > LOST_S:
+                self._wait(1.0)  # a child that is dying (an abort writing its core) ends within this: say so
+                if self.proc.poll() is not None:
+                    continue
                 self.kill()
                 raise RigStopped(f"{self.lost}: no state from it for {LOST_S:g} s")
             if not self.watch and now > next_probe:  # connecting: ur_rtde's handshake starves the heartbeat
