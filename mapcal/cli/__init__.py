@@ -22,7 +22,7 @@ from mapcal.errors import MapcalError, plain_numbers
 DESCRIPTION = """\
 Calibrate a robot-held ultrasound probe (X = image_to_tcp) with one active element that pure robot
 translations turn into a multi-point phantom. Start with `mapcal rehearse` (the whole protocol on a simulated
-UR5, about 4 minutes), then `mapcal view` / the run's report.html; on the physical arm, `mapcal run`."""
+UR5, a minute or two on a 2-core machine), then `mapcal view` / the run's report.html; on the physical arm, `mapcal run`."""
 
 EXAMPLES = """\
 examples:
