@@ -84,6 +84,16 @@ def reference_pulse(config: Config) -> np.ndarray:
     return np.exp(-0.5 * (t / sig_t) ** 2) * np.cos(2 * np.pi * src.f0_hz * t)
 
 
+def received_pulse(config: Config) -> np.ndarray:
+    """The element's received pulse sampled at fs, arrival instant at index n // 2 (ChannelData.pulse): the
+    Gaussian reference pulse, or the PZT / measured impulse response of ``[acoustics]``."""
+    if config.acoustics.impulse == "gaussian":
+        return reference_pulse(config)
+    from .artefacts import pulse_table  # noqa: PLC0415
+
+    return pulse_table(config).sampled(config.acquisition.fs_hz)
+
+
 # ------------------------------------------------------------------------------------------ array response
 @dataclass
 class _Response:
@@ -191,13 +201,32 @@ def _noise_table() -> np.ndarray:
     return ndtri((np.arange(65536) + 0.5) / 65536).astype(np.float32)
 
 
-def _synth_array(geom, src, axis, config, scale, sigma, rng) -> np.ndarray:
-    acq = config.acquisition
+def _place(b, tau, amp, t0, fs, n_s, shape, half_lo: int, half_hi: int) -> None:
+    """Add amp·shape(t − τ) to the chunk buffer b (n, m, n_s) at the samples within [−half_lo, half_hi] of τ."""
+    n, m = tau.shape
+    kc = np.rint((tau - t0) * fs).astype(np.int64)
+    k = kc[..., None] + np.arange(-half_lo, half_hi + 1)
+    t = t0 + k / fs - tau[..., None]
+    vals = amp[..., None] * shape(t)
+    ok = (k >= 0) & (k < n_s) & (amp[..., None] != 0)
+    flat = (np.arange(n * m).reshape(n, m, 1) * n_s + k)[ok]
+    b.reshape(-1)[flat] += vals[ok].astype(np.float32)  # indices unique within one call
+
+
+def _synth_array(geom, src, axis, config, scale, sigma, rng, array_index: int = 0) -> np.ndarray:
+    from . import artefacts  # noqa: PLC0415
+
+    acq, art = config.acquisition, config.acoustics
     fs, n_s, t0 = acq.fs_hz, acq.n_samples, acq.trigger_delay_s
     c_mm_s = speed_of_sound(config.medium) * 1e3
     n, m = src.shape[0], geom.n_elements
     out = np.empty((n, m, n_s), np.int16)
     buf = np.empty((min(n, _CHUNK), m, n_s), np.float32)
+    if art.any:
+        chan = artefacts.channel_properties(m, art, array_index)
+        table = artefacts.pulse_table(config) if art.impulse != "gaussian" else None
+        fixed = (chan.dc[:, None] + artefacts.feedthrough(art, config.source.f0_hz, fs, n_s, t0)[None, :])
+        fixed = fixed.astype(np.float32)
     for i0 in range(0, n, _CHUNK):
         i1 = min(n, i0 + _CHUNK)
         b = buf[: i1 - i0]
@@ -211,15 +240,24 @@ def _synth_array(geom, src, axis, config, scale, sigma, rng) -> np.ndarray:
             b.fill(0.0)
         resp = _response(geom, src[i0:i1], axis[i0:i1], config)
         half = int(np.ceil(_WINDOW_SIGMAS * resp.sigma_t.max() * fs)) + 1
-        tau = resp.r_mm / c_mm_s  # s
-        kc = np.rint((tau - t0) * fs).astype(np.int64)
-        k = kc[..., None] + np.arange(-half, half + 1)
-        t = t0 + k / fs - tau[..., None]
-        vals = (resp.amp * scale)[..., None] * np.exp(-0.5 * (t / resp.sigma_t[..., None]) ** 2)
-        vals *= np.cos(2 * np.pi * resp.f0[..., None] * t)
-        ok = (k >= 0) & (k < n_s)
-        flat = (np.arange((i1 - i0) * m).reshape(i1 - i0, m, 1) * n_s + k)[ok]
-        b.reshape(-1)[flat] += vals[ok].astype(np.float32)
+        amp = resp.amp * scale
+
+        def gauss(t, f=resp.f0[..., None], s=resp.sigma_t[..., None]):
+            return np.exp(-0.5 * (t / s) ** 2) * np.cos(2 * np.pi * f * t)
+
+        if not art.any:
+            _place(b, resp.r_mm / c_mm_s, amp, t0, fs, n_s, gauss, half, half)
+        else:
+            paths = artefacts.arrivals(geom.positions_mm, src[i0:i1], axis[i0:i1], resp.r_mm, art, rng)
+            if table is None:
+                shape, lo, hi = gauss, half, half
+            else:
+                def shape(t):
+                    return np.interp(t, table.t_s, table.p, left=0.0, right=0.0)
+                lo, hi = int(np.ceil(table.pre_s * fs)) + 1, int(np.ceil(table.post_s * fs)) + 1
+            for r_k, g_k in zip(paths.r_mm, paths.gain):
+                _place(b, r_k / c_mm_s + chan.delay_s, amp * g_k * chan.gain, t0, fs, n_s, shape, lo, hi)
+            b += fixed
         np.rint(b, out=b)
         np.clip(b, -32768, 32767, out=b)
         np.copyto(out[i0:i1], b, casting="unsafe")
@@ -234,10 +272,10 @@ def synthesize(source_in_image_mm, config: Config, rng: np.random.Generator,
     scale, sigma = _scale(config)
     lin, cvx = arrays(config.probe)
     rf = _synth_array(lin, src, axis, config, scale, sigma, rng)
-    rf2 = _synth_array(cvx, src, axis, config, scale, sigma, rng) if config.probe.biplane else None
+    rf2 = _synth_array(cvx, src, axis, config, scale, sigma, rng, 1) if config.probe.biplane else None
     return ChannelData(
         rf=rf, fs=config.acquisition.fs_hz, t0=config.acquisition.trigger_delay_s,
         sos=speed_of_sound(config.medium), elements_mm=lin.positions_mm,
         rf2=rf2, elements2_mm=cvx.positions_mm if config.probe.biplane else None,
-        f0=config.source.f0_hz, pulse=reference_pulse(config),
+        f0=config.source.f0_hz, pulse=received_pulse(config),
     )

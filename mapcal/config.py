@@ -168,6 +168,57 @@ class AcquisitionConfig(Section):
 
 
 # ----------------------------------------------------------------------------------- protocol, simulation
+class AcousticsConfig(Section):
+    """Channel-data artefacts of a real rig, added by the simulator (envs/artefacts.py, docs/acoustics.md
+    "Artefacts"). Every one is off here (the clean one-way model); configs/sim.toml switches the realistic ones on."""
+
+    impulse: Literal["gaussian", "pzt", "file"] = Field(
+        "gaussian", description="element impulse response: the Gaussian pulse, an under-damped PZT (the Gaussian "
+        "drive filtered by a resonance at source.f0_hz with ring_time_s), or a measured pulse (pulse_file)")
+    ring_time_s: float = Field(0.1e-6, gt=0, le=5e-6, description="PZT resonance: 1/e amplitude decay time (s)")
+    pulse_file: str | None = Field(None, description="NPZ with 'pulse' (sampled at acquisition.fs_hz) and "
+                                   "'arrival_index' (sample of the arrival instant, the onset)")
+    reverberation: bool = Field(False, description="probe face <-> element reverberation: copies at 3x, 5x range")
+    reverberation_gain: float = Field(0.3, ge=0, le=2, description="amplitude of the 3x copy over the direct wave "
+                                      "(the 5x copy: its square)")
+    image_sources: bool = Field(False, description="reflections off the post, tank floor and walls (image sources)")
+    post_offset_mm: float = Field(3.0, gt=0, le=50, description="post face behind the disc (the post echo's image "
+                                  "source lies 2x this behind the element, along its axis)")
+    post_gain: float = Field(0.5, ge=0, le=2, description="post echo amplitude over the direct wave")
+    wall_gain: float = Field(0.3, ge=0, le=2, description="floor/wall echo amplitude (reflection coefficient)")
+    wall_distance_mm: tuple[float, float] = Field(
+        (4.0, 20.0), description="acoustics-only runs: distance (min, max) of the floor/wall planes beyond the "
+        "element, mm (the simulated rig uses the tank's real planes)")
+    shadow_fraction: float = Field(0.0, ge=0, le=1, description="share of acquisitions whose direct path is "
+                                   "partly shadowed (then shadow_gain), so the post echo is the strongest arrival")
+    shadow_gain: float = Field(0.5, ge=0, le=1, description="direct-path amplitude factor when shadowed")
+    feedthrough_counts: float = Field(0.0, ge=0, le=32767, description="pulser feed-through burst at the trigger "
+                                      "(t = 0 after firing) on every channel, peak counts; 0: none")
+    feedthrough_ring_s: float = Field(0.3e-6, gt=0, le=10e-6, description="feed-through decay time (s)")
+    gain_spread_db: float = Field(0.0, ge=0, le=10, description="SD of the per-channel gain (dB)")
+    delay_spread_s: float = Field(0.0, ge=0, le=100e-9, description="SD of the per-channel delay (s)")
+    dead_elements: int = Field(0, ge=0, le=64, description="channels with no signal (per array)")
+    weak_elements: int = Field(0, ge=0, le=64, description="channels weakened by weak_db (per array)")
+    weak_db: float = Field(12.0, ge=0, le=60, description="attenuation of a weak channel (dB)")
+    dc_offset_counts: float = Field(0.0, ge=0, le=5000, description="SD of the per-channel DC offset (counts)")
+    channel_seed: int = Field(1, ge=0, description="seed of the probe's fixed channel properties (gains, delays, "
+                              "dead and weak elements, offsets)")
+
+    @model_validator(mode="after")
+    def _check(self):
+        _check_min_max("acoustics", "wall_distance_mm", self.wall_distance_mm, lower=0.1)
+        if self.impulse == "file" and not self.pulse_file:
+            raise ValueError("acoustics.impulse = 'file' needs acoustics.pulse_file")
+        return self
+
+    @property
+    def any(self) -> bool:
+        """True when some artefact is on."""
+        return (self.impulse != "gaussian" or self.reverberation or self.image_sources or self.shadow_fraction > 0
+                or self.feedthrough_counts > 0 or self.gain_spread_db > 0 or self.delay_spread_s > 0
+                or self.dead_elements > 0 or self.weak_elements > 0 or self.dc_offset_counts > 0)
+
+
 class ProtocolConfig(Section):
     """The pose plan: ``steps**3`` orientations (rotations about x, y, z of the reference frame in ``step_deg``
     steps) and at each a virtual phantom of ``n_points`` pure Base-frame robot translations (see mapcal.plan)."""
@@ -507,6 +558,7 @@ class Config(Section):
     source: SourceConfig = SourceConfig()
     medium: MediumConfig = MediumConfig()
     acquisition: AcquisitionConfig = AcquisitionConfig()
+    acoustics: AcousticsConfig = AcousticsConfig()
     study: StudyConfig = StudyConfig()
     recording: RecordingConfig = RecordingConfig()
     sequence: SequenceConfig = SequenceConfig()
