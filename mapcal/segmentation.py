@@ -29,6 +29,7 @@ from typing import Mapping
 import numpy as np
 import scipy.fft as sfft
 
+from mapcal import arrivals
 from mapcal.config import SegmentationConfig, load_config
 from mapcal.errors import InputError
 
@@ -36,7 +37,8 @@ _COARSE_BLOCK = 4  # acquisitions per coarse FFT block (keeps the transform in c
 _FINE_BLOCK = 16  # acquisitions per fine-window FFT block
 _COARSE_BAND = 0.99  # share of the template energy kept by the decimated coarse matched filter
 CSV_COLUMNS = ("acq", "lateral_mm", "axial_mm", "elevation_mm", "range_mm", "amplitude", "snr_db", "ok")
-EXTRA_COLUMNS = ("sd_lateral_mm", "sd_axial_mm", "sd_elevation_mm", "sd_range_mm", "n_elements", "snr2_db")
+EXTRA_COLUMNS = ("sd_lateral_mm", "sd_axial_mm", "sd_elevation_mm", "sd_range_mm", "n_elements", "snr2_db",
+                 "quality", "competing_lateral_mm", "competing_range_mm")
 
 
 # ----------------------------------------------------------------------------------------------- settings
@@ -84,6 +86,9 @@ class SegmentationResult:
     n_elements: np.ndarray
     linear: ArrayArrivals
     convex: ArrayArrivals | None = None
+    quality: np.ndarray | None = None  # (n_acq,) int flags, mapcal.arrivals (COMPETING, CLIPPED, NO_MOVEOUT, ...)
+    competing_lateral_mm: np.ndarray | None = None  # the other arrival that fits a point source (coarse), or NaN
+    competing_range_mm: np.ndarray | None = None
 
     @property
     def n_acq(self) -> int:
@@ -432,25 +437,41 @@ class _Channels:
             kk_ = np.arange(k_lo, k_hi + 1)
             g = (kk_ >= lag_lo[:, None]) & (kk_ <= lag_hi[:, None])
             seg = np.where(g[:, None, :], seg, -1.0)
-        k = np.argmax(seg, axis=-1) + k_lo  # (A, nc)
-        kk = k[..., None]
-        y0, ym, yp = (np.take_along_axis(pw, kk + o, -1)[..., 0].astype(np.float64) for o in (0, -1, 1))
-        lm, l0, lp = (np.log(np.maximum(v, 1e-30)) for v in (ym, y0, yp))
-        den = lm - 2 * l0 + lp
-        frac = np.clip(np.where(den < 0, 0.5 * (lm - lp) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
-        lag = (k + frac) * self.dec
-        # noise: mean power away from the peak (one pulse per channel), median over the subset
-        w = int(np.ceil(2 * tmpl.length / self.dec)) + 1
-        near = np.clip(k[..., None] + np.arange(-w, w + 1), 0, m - 1)
-        tot = pw.sum(-1).astype(np.float64) - np.take_along_axis(pw, near, -1).sum(-1)
-        noise = np.median(tot / (m - 2 * w - 1), axis=1) * scale / self.band_fraction
-        floor = 2 * tmpl.e2 * (1 / 12 if rf.dtype.kind in "iu" else 1e-24 * float(y0.max(initial=1e-30)) * scale)
+        # arrivals: noise from the median power (robust to echoes and feed-through), no-moveout lags removed,
+        # the earliest peak per channel beside the strongest (mapcal.arrivals)
+        noise = arrivals.noise_power(pw) * scale / self.band_fraction
+        floor = 2 * tmpl.e2 * (1 / 12 if rf.dtype.kind in "iu" else 1e-24 * float(pw.max(initial=1e-30)) * scale)
         noise = np.maximum(noise, floor)  # at least the quantisation noise
-        y0 = y0 * scale
+        thr = 10 ** (cfg.detect_db / 10) * noise / scale
+        above = pw >= thr[:, None, None].astype(np.float32)
+        live = np.any(pw[..., ::8] > 0, axis=-1)
+        w = int(np.ceil(2 * tmpl.length / self.dec)) + 1
+        flat = arrivals.no_moveout_mask(above, live, w)
+        no_moveout = flat[:, k_lo : k_hi + 1].any(axis=1)
+        if no_moveout.any():
+            pw = np.where(flat[:, None, :], np.float32(0.0), pw)
+            above &= ~flat[:, None, :]
+            seg = np.where(flat[:, None, k_lo : k_hi + 1], -1.0, seg)
+        k = np.argmax(seg, axis=-1) + k_lo  # (A, nc) strongest
+        k_e, found_e = arrivals.earliest_peaks(pw, above, k_lo, k_hi, w)
+
+        def refine(k):
+            kk = k[..., None]
+            y0, ym, yp = (np.take_along_axis(pw, kk + o, -1)[..., 0].astype(np.float64) for o in (0, -1, 1))
+            lm, l0, lp = (np.log(np.maximum(v, 1e-30)) for v in (ym, y0, yp))
+            den = lm - 2 * l0 + lp
+            frac = np.clip(np.where(den < 0, 0.5 * (lm - lp) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
+            return (k + frac) * self.dec, y0 * scale
+
+        lag, y0 = refine(k)
+        lag_e, y0_e = refine(k_e)
         ratio = y0 / noise[:, None]
         pool = ratio >= 10 ** (cfg.detect_db / 10)
+        ratio_e = y0_e / noise[:, None]
+        pool_e = found_e & (ratio_e >= 10 ** (cfg.detect_db / 10))
         peak_amp = np.sqrt(y0.max(axis=1)) / tmpl.e2
         snr = 20 * np.log10(np.maximum(peak_amp, 1e-30) / np.sqrt(noise / (2 * tmpl.e2)))
+        self.earliest = (self.distance(lag_e, t0), np.where(pool_e, ratio_e, 0.0), no_moveout)
         return self.distance(lag, t0), np.where(pool, ratio, 0.0), noise, snr
 
     def windows(self, rf: np.ndarray, t0: np.ndarray, d_pred: np.ndarray):
@@ -732,7 +753,12 @@ def _linear_part(lin: _Channels, line: _Line, rf, t0, rng, cfg) -> dict:
     tol = cfg.consensus_samples * lin.c / lin.fs
     tol_fine = cfg.fine_consensus_samples * lin.c / lin.fs
     d_c, strength, noise, snr_c = lin.detect(rf, t0)
-    theta_c, ok_c, _ = _ransac_line(line, lin.coarse_idx, d_c, strength, cfg, rng, tol, 2)
+    # arrivals: hypotheses from each channel's strongest and earliest peak; the earliest consistent one is taken
+    theta_s, ok_s, inl_s = _ransac_line(line, lin.coarse_idx, d_c, strength, cfg, rng, tol, 2)
+    d_e, strength_e, no_moveout = lin.earliest
+    theta_e, ok_e, inl_e = _ransac_line(line, lin.coarse_idx, d_e, strength_e, cfg, rng, tol, 2)
+    choice = arrivals.choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, lin.coarse_idx, tol)
+    theta_c, ok_c = choice.theta, choice.ok
     all_el = np.arange(line.n)
     fit = _ArrayFit(lin, line, line.predict, lambda d, w: _ransac_line(line, all_el, d, w, cfg, rng, tol_fine),
                     cfg, rf, t0, noise).run(theta_c, ok_c)
@@ -747,7 +773,8 @@ def _linear_part(lin: _Channels, line: _Line, rf, t0, rng, cfg) -> dict:
           & (r >= cfg.min_range_mm) & (r <= cfg.max_range_mm) & np.all(np.isfinite(theta), axis=1))
     return dict(theta=theta, cov=cov, ok=ok, n_used=n_used, amplitude=np.where(ok_c, amplitude, np.nan), snr_db=snr,
                 noise_sd=sig, dist=np.where(wf > 0, d2, np.nan), amp=np.where(fit["usable"], fit["amp"], np.nan),
-                w=wf, d=d2)
+                w=wf, d=d2, quality=arrivals.quality(choice, no_moveout, rf) * ok,
+                competing=np.where((choice.competing & ok)[:, None], choice.theta_other, np.nan))
 
 
 def _segment_chunk(lin: _Channels, line: _Line, rf, t0, rng, cfg, cvx: _Channels | None, rf2, elements2,
@@ -768,6 +795,7 @@ def _segment_chunk(lin: _Channels, line: _Line, rf, t0, rng, cfg, cvx: _Channels
     tol_fine = cfg.fine_consensus_samples * lin.c / lin.fs
     # second array: circle-constrained coarse start, then the same fine stages in a joint 3-D fit
     d_c2, strength2, noise2, snr_c2 = cvx.detect(rf2, t0)
+    d_c2, strength2 = cvx.earliest[0], cvx.earliest[1]  # arrivals: each channel's earliest peak, not its strongest
     s_c, okc2, _ = _ransac_circle(line, theta, elements2[cvx.coarse_idx], d_c2, strength2, tol, 16)
     okc2 &= ok
     e2 = _Points(elements2)
@@ -906,7 +934,9 @@ def _assemble(line: _Line, r: dict) -> SegmentationResult:
         lateral_mm=mask(lateral), axial_mm=mask(axial), elevation_mm=mask(elev), range_mm=mask(rng_),
         amplitude=r["amplitude"], snr_db=r["snr_db"], ok=ok.copy(), is3d=is3d,
         sd_lateral_mm=mask(sd_lat), sd_axial_mm=mask(sd_ax), sd_elevation_mm=mask(sd_el), sd_range_mm=mask(sd_rng),
-        n_elements=np.where(ok, n_el, 0), linear=linear, convex=convex)
+        n_elements=np.where(ok, n_el, 0), linear=linear, convex=convex, quality=r["quality"],
+        competing_lateral_mm=line.centre[0] + r["competing"][:, 0] * ux,
+        competing_range_mm=np.sqrt(np.maximum(r["competing"][:, 1], 0.0)))
 
 
 # ------------------------------------------------------------------------------------------ Cramér-Rao bound
@@ -988,7 +1018,8 @@ def result_to_csv(result: SegmentationResult) -> str:
                     _fmt(result.range_mm[i]), _fmt(result.amplitude[i], 3), _fmt(result.snr_db[i], 2), int(ok),
                     _fmt(result.sd_lateral_mm[i], 5), _fmt(result.sd_axial_mm[i], 5),
                     _fmt(result.sd_elevation_mm[i], 5), _fmt(result.sd_range_mm[i], 5),
-                    int(result.n_elements[i]), _fmt(snr2[i], 2)])
+                    int(result.n_elements[i]), _fmt(snr2[i], 2), arrivals.flag_text(result.quality[i]),
+                    _fmt(result.competing_lateral_mm[i]), _fmt(result.competing_range_mm[i])])
     return buf.getvalue()
 
 

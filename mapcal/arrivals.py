@@ -1,0 +1,123 @@
+"""Candidate arrivals of the active element, and the choice among them (docs/segmentation.md, "Which arrival").
+
+A real recording holds more than the direct wave: reverberation between the probe face and the element, echoes
+off the post, the tank floor and walls (each with a point source's moveout, later than the direct one), the
+pulser's feed-through at the trigger (no moveout) and, at some poses, a later arrival stronger than the direct
+one. The segmenter therefore takes the EARLIEST arrival that a point source's moveout fits across enough
+elements, not the strongest. Used by mapcal.segmentation's coarse stage (hooks marked ``# arrivals:``).
+
+Shapes: A acquisitions, nc coarse elements, m decimated lags. Powers are |z|² of the decimated matched filter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# quality flags (bits of SegmentationResult.quality)
+COMPETING = 1  # a second arrival fits a point source too (its position: competing_*_mm)
+CLIPPED = 2  # samples at int16 full scale in the acquisition
+NO_MOVEOUT = 4  # an arrival at the same time on most channels (feed-through) was removed
+PULSE_MISMATCH = 8  # the data do not match the configured pulse (onset reference unreliable)
+FLAG_NAMES = {COMPETING: "competing", CLIPPED: "clipped", NO_MOVEOUT: "feedthrough", PULSE_MISMATCH: "pulse_mismatch"}
+
+_NO_MOVEOUT_FRACTION = 0.7  # share of live coarse channels above threshold at one lag: no moveout
+_MIN_SUPPORT = 3  # coarse elements an earlier arrival needs to be taken
+_SUPPORT_FRACTION = 0.5  # ... and this share of the competing arrival's support
+
+
+def flag_text(q: int) -> str:
+    """'competing+clipped' etc.; '' for 0."""
+    return "+".join(name for bit, name in FLAG_NAMES.items() if int(q) & bit)
+
+
+def noise_power(pw: np.ndarray) -> np.ndarray:
+    """(A,) per-lag noise power of |z|²: median over lags / ln 2 (exact for complex Gaussian noise, and robust to
+    the few lags that hold arrivals, echoes and feed-through), median over the live channels."""
+    med = np.median(pw[..., ::4], axis=-1) / np.log(2.0)  # every 4th lag: 4x cheaper, as good
+    live = med > 0
+    med = np.where(live, med, np.nan)
+    out = np.nanmedian(med, axis=1)
+    return np.where(np.isfinite(out), out, 0.0)
+
+
+def no_moveout_mask(above: np.ndarray, live: np.ndarray, halfwidth: int) -> np.ndarray:
+    """(A, m) lags where an arrival sits at the same time on >= 70 % of the live channels (a point source within
+    the field of view never does: its moveout spreads the arrivals), widened by ``halfwidth`` lags."""
+    n_live = np.maximum(live.sum(axis=1), 1)
+    frac = above.sum(axis=1) / n_live[:, None]
+    flat = frac >= _NO_MOVEOUT_FRACTION
+    if halfwidth > 0 and flat.any():
+        c = np.concatenate([np.zeros((flat.shape[0], 1), int), np.cumsum(flat, axis=1)], axis=1)
+        m = flat.shape[1]
+        lo = np.clip(np.arange(m) - halfwidth, 0, m)
+        hi = np.clip(np.arange(m) + halfwidth + 1, 0, m)
+        flat = (c[:, hi] - c[:, lo]) > 0
+    return flat
+
+
+def earliest_peaks(pw: np.ndarray, above: np.ndarray, k_lo: int, k_hi: int, width: int):
+    """Per channel: the first local maximum of pw at or after the first lag in [k_lo, k_hi] where ``above``;
+    (k (A, nc) int, found (A, nc) bool). ``width``: lags searched after the crossing."""
+    A, nc, m = pw.shape
+    gate = np.zeros(m, bool)
+    gate[k_lo : k_hi + 1] = True
+    a = above & gate
+    found = a.any(axis=-1)
+    first = np.argmax(a, axis=-1)
+    offs = np.arange(width + 1)
+    ks = np.clip(first[..., None] + offs, 0, m - 1)
+    v = np.take_along_axis(pw, ks, -1)
+    nxt = np.take_along_axis(pw, np.clip(ks + 1, 0, m - 1), -1)
+    desc = (nxt < v) | (offs == width)
+    j = np.argmax(desc, axis=-1)
+    k = np.clip(first + j, 1, m - 2)
+    return k, found
+
+
+@dataclass
+class Choice:
+    """The coarse hypothesis taken per acquisition and the one it beat: θ = (l, r²) (A, 2), ok (A,),
+    ``competing`` (A,) whether a different arrival also fits, its θ ``theta_other`` (A, 2); supports (A,)."""
+
+    theta: np.ndarray
+    ok: np.ndarray
+    competing: np.ndarray
+    theta_other: np.ndarray
+    support: np.ndarray
+    support_other: np.ndarray
+    earliest_taken: np.ndarray
+
+
+def choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, idx, tol_mm: float) -> Choice:
+    """Between the hypothesis fitted to each channel's earliest peak (e) and to its strongest peak (s): the
+    earlier one (smaller predicted path on the elements either supports) when it has at least 3 and half the
+    other's supporting elements; the other is reported as competing when both fit and they differ."""
+    ne, ns = inl_e.sum(axis=1), inl_s.sum(axis=1)
+    both = ok_e & ok_s
+    de = line.predict(theta_e, idx)
+    ds = line.predict(theta_s, idx)
+    union = inl_e | inl_s
+    nu = np.maximum(union.sum(axis=1), 1)
+    diff = np.sum(np.where(union, de - ds, 0.0), axis=1) / nu  # mean path difference (mm), e minus s
+    same = np.sum(union & (np.abs(de - ds) < tol_mm), axis=1) >= 0.5 * nu
+    e_earlier = diff < 0
+    strong_enough_e = ne >= np.maximum(_MIN_SUPPORT, _SUPPORT_FRACTION * ns)
+    strong_enough_s = ns >= np.maximum(_MIN_SUPPORT, _SUPPORT_FRACTION * ne)
+    take_e = np.where(both & ~same, np.where(e_earlier, strong_enough_e, ~strong_enough_s),
+                      np.where(both, ne >= ns, ok_e))
+    # when both fit the same arrival, the set with more support gives the better start
+    theta = np.where(take_e[:, None], theta_e, theta_s)
+    other = np.where(take_e[:, None], theta_s, theta_e)
+    competing = both & ~same & strong_enough_e & strong_enough_s
+    return Choice(theta, ok_e | ok_s, competing, other, np.where(take_e, ne, ns), np.where(take_e, ns, ne), take_e)
+
+
+def quality(choice: Choice, no_moveout: np.ndarray, rf: np.ndarray) -> np.ndarray:
+    """(A,) int quality flags of one array's coarse stage (bits COMPETING, CLIPPED, NO_MOVEOUT)."""
+    q = np.where(choice.competing, COMPETING, 0) | np.where(no_moveout, NO_MOVEOUT, 0)
+    if rf.dtype == np.int16:
+        clipped = (rf.max(axis=(1, 2)) >= 32767) | (rf.min(axis=(1, 2)) <= -32768)
+        q = q | np.where(clipped, CLIPPED, 0)
+    return q.astype(np.int64)
