@@ -23,7 +23,7 @@ PULSE_MISMATCH = 8  # the data do not match the configured pulse (onset referenc
 FLAG_NAMES = {COMPETING: "competing", CLIPPED: "clipped", NO_MOVEOUT: "feedthrough", PULSE_MISMATCH: "pulse_mismatch"}
 
 _NO_MOVEOUT_FRACTION = 0.7  # share of live coarse channels above threshold at one lag: no moveout
-_MIN_SUPPORT = 3  # coarse elements an earlier arrival needs to be taken
+_MIN_SUPPORT = 3  # coarse elements an earlier arrival needs to be taken (else: retried on every element)
 _SUPPORT_FRACTION = 0.5  # ... and this share of the competing arrival's support
 
 
@@ -88,6 +88,7 @@ class Choice:
     support: np.ndarray
     support_other: np.ndarray
     earliest_taken: np.ndarray
+    ambiguous: np.ndarray  # an earlier arrival fits but with too little support in the subset: retry on all elements
 
 
 def choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, idx, tol_mm: float) -> Choice:
@@ -111,7 +112,11 @@ def choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, idx, tol_mm: float)
     theta = np.where(take_e[:, None], theta_e, theta_s)
     other = np.where(take_e[:, None], theta_s, theta_e)
     competing = both & ~same & strong_enough_e & strong_enough_s
-    return Choice(theta, ok_e | ok_s, competing, other, np.where(take_e, ne, ns), np.where(take_e, ns, ne), take_e)
+    support = np.where(take_e, ne, ns)
+    # an earlier arrival rejected for support, or too few subset elements to judge: retry on every element
+    ambiguous = (both & ~same & e_earlier & ~take_e) | (support < _MIN_SUPPORT)
+    return Choice(theta, ok_e | ok_s, competing, other, support, np.where(take_e, ns, ne), take_e,
+                  ambiguous)
 
 
 def quality(choice: Choice, no_moveout: np.ndarray, rf: np.ndarray) -> np.ndarray:

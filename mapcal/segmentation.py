@@ -774,7 +774,8 @@ def _linear_part(lin: _Channels, line: _Line, rf, t0, rng, cfg) -> dict:
     return dict(theta=theta, cov=cov, ok=ok, n_used=n_used, amplitude=np.where(ok_c, amplitude, np.nan), snr_db=snr,
                 noise_sd=sig, dist=np.where(wf > 0, d2, np.nan), amp=np.where(fit["usable"], fit["amp"], np.nan),
                 w=wf, d=d2, quality=arrivals.quality(choice, no_moveout, rf) * ok,
-                competing=np.where((choice.competing & ok)[:, None], choice.theta_other, np.nan))
+                competing=np.where((choice.competing & ok)[:, None], choice.theta_other, np.nan),
+                ambiguous=choice.ambiguous)
 
 
 def _segment_chunk(lin: _Channels, line: _Line, rf, t0, rng, cfg, cvx: _Channels | None, rf2, elements2,
@@ -782,9 +783,10 @@ def _segment_chunk(lin: _Channels, line: _Line, rf, t0, rng, cfg, cvx: _Channels
     """All stages for a chunk of acquisitions; returns a dict of per-acquisition arrays. ``lin_full``: retry the
     linear array's acquisitions without an arrival with the coarse search on every element."""
     out = _linear_part(lin, line, rf, t0, rng, cfg)
-    again = np.flatnonzero(~out["ok"])
+    again = np.flatnonzero(~out["ok"] | out.pop("ambiguous"))  # arrivals: an under-supported earlier arrival too
     if lin_full is not None and again.size:
         p2 = _linear_part(lin_full, line, rf[again], t0[again], rng, full_cfg)
+        p2.pop("ambiguous")
         take = again[p2["ok"]]
         for k in out:
             out[k][take] = p2[k][p2["ok"]]
