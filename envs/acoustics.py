@@ -248,7 +248,7 @@ def _synth_array(geom, src, axis, config, scale, sigma, rng, array_index: int = 
         if not art.any:
             _place(b, resp.r_mm / c_mm_s, amp, t0, fs, n_s, gauss, half, half)
         else:
-            paths = artefacts.arrivals(geom.positions_mm, src[i0:i1], axis[i0:i1], resp.r_mm, art, rng)
+            paths = artefacts.arrivals(geom.positions_mm, src[i0:i1], axis[i0:i1], resp.r_mm, art, rng, c_mm_s)
             if table is None:
                 shape, lo, hi = gauss, half, half
             else:

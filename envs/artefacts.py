@@ -96,14 +96,14 @@ def pulse_table(config: Config) -> PulseTable:
 @dataclass
 class Paths:
     """Every arrival of a chunk: one-way path length ``r_mm`` (k, n, m) and amplitude factor ``gain`` (k, n, m)
-    relative to the direct wave's amplitude model (k = 0 is the direct wave)."""
+    relative to the direct wave's amplitude model (k = 0 is the direct wave; c_mm_s the speed of sound)."""
 
     r_mm: np.ndarray
     gain: np.ndarray
 
 
 def arrivals(elements_mm: np.ndarray, src: np.ndarray, axis: np.ndarray, r_direct: np.ndarray,
-             cfg: AcousticsConfig, rng: np.random.Generator) -> Paths:
+             cfg: AcousticsConfig, rng: np.random.Generator, c_mm_s: float) -> Paths:
     """Paths of the direct wave and the later arrivals for sources (n, 3) facing ``axis`` (n, 3), elements (m, 3).
 
     Reverberation probe face <-> element: r + 2k·r_min (k = 1, 2; r_min the distance to the nearest element:
@@ -117,6 +117,9 @@ def arrivals(elements_mm: np.ndarray, src: np.ndarray, axis: np.ndarray, r_direc
     if cfg.shadow_fraction > 0:
         shadow = rng.random(n) < cfg.shadow_fraction
         gs[0] = np.where(shadow[:, None], cfg.shadow_gain, 1.0) * gs[0]
+    if cfg.element_echo_delay_s > 0:  # the element's own reverberation: the same moveout, a fixed delay
+        rs.append(r_direct + c_mm_s * cfg.element_echo_delay_s)
+        gs.append(np.full_like(r_direct, cfg.element_echo_gain))
     if cfg.reverberation:
         r_min = r_direct.min(axis=1, keepdims=True)
         for k in (1, 2):

@@ -181,6 +181,9 @@ class AcousticsConfig(Section):
     reverberation: bool = Field(False, description="probe face <-> element reverberation: copies at 3x, 5x range")
     reverberation_gain: float = Field(0.3, ge=0, le=2, description="amplitude of the 3x copy over the direct wave "
                                       "(the 5x copy: its square)")
+    element_echo_delay_s: float = Field(0.0, ge=0, le=20e-6, description="a copy of the direct wave this much later "
+                                        "(the element's own backing/matching-layer reverberation), same moveout; 0: none")
+    element_echo_gain: float = Field(0.5, ge=0, le=4, description="amplitude of that copy over the direct wave")
     image_sources: bool = Field(False, description="reflections off the post, tank floor and walls (image sources)")
     post_offset_mm: float = Field(3.0, gt=0, le=50, description="post face behind the disc (the post echo's image "
                                   "source lies 2x this behind the element, along its axis)")
@@ -214,7 +217,7 @@ class AcousticsConfig(Section):
     @property
     def any(self) -> bool:
         """True when some artefact is on."""
-        return (self.impulse != "gaussian" or self.reverberation or self.image_sources or self.shadow_fraction > 0
+        return (self.impulse != "gaussian" or self.reverberation or self.element_echo_delay_s > 0 or self.image_sources or self.shadow_fraction > 0
                 or self.feedthrough_counts > 0 or self.gain_spread_db > 0 or self.delay_spread_s > 0
                 or self.dead_elements > 0 or self.weak_elements > 0 or self.dc_offset_counts > 0)
 

@@ -432,6 +432,9 @@ class _Channels:
         lag_hi = ((self.max_distance_mm / c - t0) * fs - tmpl.ref) / self.dec
         k_lo = int(np.clip(np.ceil(lag_lo.min()), 1, m - 2))
         k_hi = int(np.clip(np.floor(lag_hi.max()), k_lo, m - 2))
+        # arrivals: the last template length of lags wraps around to the record's start (circular correlation:
+        # the feed-through would reappear there)
+        k_hi = max(k_lo, min(k_hi, int(np.floor((self.S - tmpl.length) / self.dec)) - 1))
         seg = pw[..., k_lo : k_hi + 1]
         if np.ptp(t0) > 0:  # per-acquisition gates differ: mask the rest
             kk_ = np.arange(k_lo, k_hi + 1)
@@ -722,7 +725,7 @@ class _ArrayFit:
             span = _span(w2, cfg.aperture_grow)
             a_env = np.where(w2 > 0, amp, 0.0)
             core = (a_env >= a_env.max(axis=1, keepdims=True) * 10 ** (-cfg.core_db / 20)) & (w2 > 0)
-            core &= _main_cluster(np.where(core, a_env, 0.0), 0)
+            core &= _main_cluster(np.where(core, a_env, 0.0), cfg.aperture_gap)  # arrivals: bridge dead/weak elements
             # the phase lattice is unambiguous only if the envelope fit predicts each core arrival to a fraction
             # of a period (phase_pin_periods)
             J = self.model.jacobian(theta2, np.maximum(self.model.predict(theta2), 1e-9))
