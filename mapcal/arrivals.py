@@ -24,7 +24,8 @@ FLAG_NAMES = {COMPETING: "competing", CLIPPED: "clipped", NO_MOVEOUT: "feedthrou
 
 _NO_MOVEOUT_FRACTION = 0.7  # share of live coarse channels above threshold at one lag: no moveout
 _MIN_SUPPORT = 3  # coarse elements an earlier arrival needs to be taken (else: retried on every element)
-_SUPPORT_FRACTION = 0.5  # ... and this share of the competing arrival's support
+_SUPPORT_FRACTION = 0.3  # ... and this share of the competing arrival's support (a 2x stronger echo reaches
+# further across the aperture than the direct wave)
 
 
 def flag_text(q: int) -> str:
@@ -76,6 +77,19 @@ def earliest_peaks(pw: np.ndarray, above: np.ndarray, k_lo: int, k_hi: int, widt
     return k, found
 
 
+def earliest_hypothesis(counts: np.ndarray, valid: np.ndarray, pred: np.ndarray, pool: np.ndarray,
+                        best: np.ndarray) -> np.ndarray:
+    """(A,) index of the RANSAC hypothesis to take: among the valid ones (A, K) with at least 3 and half the best
+    one's inliers ``counts`` (A, K), the one whose predicted paths ``pred`` (A, K, nc) over the detections ``pool``
+    (A, nc) are shortest (the earliest arrival); ``best`` where none qualifies."""
+    top = np.max(np.where(valid, counts, 0), axis=1, keepdims=True)
+    eligible = valid & (counts >= np.maximum(_MIN_SUPPORT, _SUPPORT_FRACTION * top))
+    n = np.maximum(pool.sum(axis=1), 1)[:, None]
+    mean_d = np.sum(np.where(pool[:, None, :], pred, 0.0), axis=-1) / n
+    k = np.argmin(np.where(eligible, mean_d, np.inf), axis=1)
+    return np.where(eligible.any(axis=1), k, best)
+
+
 @dataclass
 class Choice:
     """The coarse hypothesis taken per acquisition and the one it beat: θ = (l, r²) (A, 2), ok (A,),
@@ -91,7 +105,7 @@ class Choice:
     ambiguous: np.ndarray  # an earlier arrival fits but with too little support in the subset: retry on all elements
 
 
-def choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, idx, tol_mm: float) -> Choice:
+def choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, idx, tol_mm: float, d_e=None, pool_e=None) -> Choice:
     """Between the hypothesis fitted to each channel's earliest peak (e) and to its strongest peak (s): the
     earlier one (smaller predicted path on the elements either supports) when it has at least 3 and half the
     other's supporting elements; the other is reported as competing when both fit and they differ."""
@@ -115,6 +129,12 @@ def choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, idx, tol_mm: float)
     support = np.where(take_e, ne, ns)
     # an earlier arrival rejected for support, or too few subset elements to judge: retry on every element
     ambiguous = (both & ~same & e_earlier & ~take_e) | (support < _MIN_SUPPORT)
+    if d_e is not None:  # an earlier detection inside the taken arrival's aperture that it does not explain
+        d_taken = line.predict(theta, idx)
+        inl = np.where(take_e[:, None], inl_e, inl_s)
+        c = np.cumsum(inl, axis=1)
+        inside = (c > 0) & (c < c[:, -1:]) | inl
+        ambiguous |= np.any(pool_e & inside & (d_e < d_taken - tol_mm), axis=1)
     return Choice(theta, ok_e | ok_s, competing, other, support, np.where(take_e, ns, ne), take_e,
                   ambiguous)
 

@@ -192,8 +192,9 @@ class AcousticsConfig(Section):
     wall_distance_mm: tuple[float, float] = Field(
         (4.0, 20.0), description="acoustics-only runs: distance (min, max) of the floor/wall planes beyond the "
         "element, mm (the simulated rig uses the tank's real planes)")
-    shadow_fraction: float = Field(0.0, ge=0, le=1, description="share of acquisitions whose direct path is "
-                                   "partly shadowed (then shadow_gain), so the post echo is the strongest arrival")
+    shadow_tilt_deg: float = Field(0.0, ge=0, le=90, description="the direct path is partly shadowed (x shadow_gain) "
+                                   "at poses where the disc's axis is more than this off the direction to the probe "
+                                   "(element tilted away), so the post echo can be the strongest arrival; 0: never")
     shadow_gain: float = Field(0.5, ge=0, le=1, description="direct-path amplitude factor when shadowed")
     feedthrough_counts: float = Field(0.0, ge=0, le=32767, description="pulser feed-through burst at the trigger "
                                       "(t = 0 after firing) on every channel, peak counts; 0: none")
@@ -217,7 +218,7 @@ class AcousticsConfig(Section):
     @property
     def any(self) -> bool:
         """True when some artefact is on."""
-        return (self.impulse != "gaussian" or self.reverberation or self.element_echo_delay_s > 0 or self.image_sources or self.shadow_fraction > 0
+        return (self.impulse != "gaussian" or self.reverberation or self.element_echo_delay_s > 0 or self.image_sources or self.shadow_tilt_deg > 0
                 or self.feedthrough_counts > 0 or self.gain_spread_db > 0 or self.delay_spread_s > 0
                 or self.dead_elements > 0 or self.weak_elements > 0 or self.dc_offset_counts > 0)
 

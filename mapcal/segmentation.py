@@ -565,7 +565,7 @@ class _Channels:
 
 
 # ------------------------------------------------------------------------------------------------ the fits
-def _ransac_line(line: _Line, idx, d_c, strength, cfg, rng, tol_mm, min_score: int = 3):
+def _ransac_line(line: _Line, idx, d_c, strength, cfg, rng, tol_mm, min_score: int = 3, earliest: bool = False):
     """Linear array: RANSAC over element pairs of the linearised model d² − a² = −2 a l + (l² + r²), then
     least squares + Gauss-Newton on the consensus set. Returns θ = (l, r²) (A, 2) and ok (A,)."""
     A, nc = d_c.shape
@@ -594,6 +594,8 @@ def _ransac_line(line: _Line, idx, d_c, strength, cfg, rng, tol_mm, min_score: i
     tie = np.log1p(np.sum(inl * strength[:, None, :], axis=-1)) / np.log1p(np.sum(strength, axis=-1) + 1)[:, None]
     score = np.where(valid, inl.sum(-1) + 0.5 * tie, -1)  # most inliers; ties: the stronger set
     best = np.argmax(score, axis=1)
+    if earliest:  # arrivals: the earliest hypothesis with enough support, not the best-supported one
+        best = arrivals.earliest_hypothesis(inl.sum(-1), valid, pred, pool, best)
     rows = np.arange(A)
     W = inl[rows, best].astype(float)
     theta0 = theta[rows, best]
@@ -759,8 +761,9 @@ def _linear_part(lin: _Channels, line: _Line, rf, t0, rng, cfg) -> dict:
     # arrivals: hypotheses from each channel's strongest and earliest peak; the earliest consistent one is taken
     theta_s, ok_s, inl_s = _ransac_line(line, lin.coarse_idx, d_c, strength, cfg, rng, tol, 2)
     d_e, strength_e, no_moveout = lin.earliest
-    theta_e, ok_e, inl_e = _ransac_line(line, lin.coarse_idx, d_e, strength_e, cfg, rng, tol, 2)
-    choice = arrivals.choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, lin.coarse_idx, tol)
+    theta_e, ok_e, inl_e = _ransac_line(line, lin.coarse_idx, d_e, strength_e, cfg, rng, tol, 2, earliest=True)
+    choice = arrivals.choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, lin.coarse_idx, tol, d_e,
+                             strength_e > 0)
     theta_c, ok_c = choice.theta, choice.ok
     all_el = np.arange(line.n)
     fit = _ArrayFit(lin, line, line.predict, lambda d, w: _ransac_line(line, all_el, d, w, cfg, rng, tol_fine),

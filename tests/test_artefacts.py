@@ -41,7 +41,7 @@ ALONE = {
     "reverberation": _pick("reverberation", "reverberation_gain"),
     "element_echo": {"element_echo_delay_s": 4e-6, "element_echo_gain": 1.5},
     "image_sources": _pick("image_sources", "post_gain", "wall_gain"),
-    "shadowing": {"image_sources": True, "post_gain": 1.0, "shadow_fraction": 0.5, "shadow_gain": 0.5},
+    "shadowing": {"image_sources": True, "post_gain": 1.0, "shadow_tilt_deg": 20.0, "shadow_gain": 0.5},
     "feedthrough": _pick("feedthrough_counts", "feedthrough_ring_s") if "feedthrough_ring_s" in REALISTIC
     else _pick("feedthrough_counts"),
     "channels": _pick("gain_spread_db", "delay_spread_s", "dead_elements", "weak_elements", "dc_offset_counts"),
