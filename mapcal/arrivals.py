@@ -78,12 +78,16 @@ def earliest_peaks(pw: np.ndarray, above: np.ndarray, k_lo: int, k_hi: int, widt
 
 
 def earliest_hypothesis(counts: np.ndarray, valid: np.ndarray, pred: np.ndarray, pool: np.ndarray,
-                        best: np.ndarray) -> np.ndarray:
-    """(A,) index of the RANSAC hypothesis to take: among the valid ones (A, K) with at least 3 and half the best
-    one's inliers ``counts`` (A, K), the one whose predicted paths ``pred`` (A, K, nc) over the detections ``pool``
-    (A, nc) are shortest (the earliest arrival); ``best`` where none qualifies."""
+                        best: np.ndarray, inl: np.ndarray) -> np.ndarray:
+    """(A,) index of the RANSAC hypothesis to take: among the valid ones (A, K) with at least 3 and 30 % of the
+    best one's inliers ``counts`` (A, K) and at most one inlier in common with it (inl (A, K, nc): a separate
+    arrival, not a hybrid of a noise pick and the best one's picks), the one whose predicted paths ``pred``
+    (A, K, nc) over the detections ``pool`` (A, nc) are shortest (the earliest arrival); else ``best``."""
     top = np.max(np.where(valid, counts, 0), axis=1, keepdims=True)
+    rows = np.arange(counts.shape[0])
+    shared = np.sum(inl & inl[rows, best][:, None, :], axis=-1)
     eligible = valid & (counts >= np.maximum(_MIN_SUPPORT, _SUPPORT_FRACTION * top))
+    eligible &= (shared <= 1) | (np.arange(counts.shape[1]) == best[:, None])
     n = np.maximum(pool.sum(axis=1), 1)[:, None]
     mean_d = np.sum(np.where(pool[:, None, :], pred, 0.0), axis=-1) / n
     k = np.argmin(np.where(eligible, mean_d, np.inf), axis=1)

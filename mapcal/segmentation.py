@@ -595,7 +595,7 @@ def _ransac_line(line: _Line, idx, d_c, strength, cfg, rng, tol_mm, min_score: i
     score = np.where(valid, inl.sum(-1) + 0.5 * tie, -1)  # most inliers; ties: the stronger set
     best = np.argmax(score, axis=1)
     if earliest:  # arrivals: the earliest hypothesis with enough support, not the best-supported one
-        best = arrivals.earliest_hypothesis(inl.sum(-1), valid, pred, pool, best)
+        best = arrivals.earliest_hypothesis(inl.sum(-1), valid, pred, pool, best, inl)
     rows = np.arange(A)
     W = inl[rows, best].astype(float)
     theta0 = theta[rows, best]
