@@ -15,10 +15,10 @@ from scipy.signal import hilbert
 
 from envs.acoustics import amplitude_model, synthesize
 from envs.artefacts import channel_properties, pulse_table
-from mapcal import arrivals
+from mapcal.acoustics import arrivals
 from mapcal.config import config_from_dict
 from mapcal.errors import InputError
-from mapcal.segmentation import localisation_crlb, segment
+from mapcal.acoustics.segmentation import localisation_crlb, segment
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = tomllib.loads((ROOT / "configs" / "sim.toml").read_text())

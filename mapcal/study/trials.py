@@ -103,7 +103,7 @@ def true_rolls(truth_x: np.ndarray, element_mm: np.ndarray):
     """``roll_start`` for ``paper_code`` (evaluation only): the roll about image x that takes each group's
     partial pose to its true pose ``T(-c) T_base_tcp X``."""
     def start(groups, partial):
-        true = groups.base_to_tcp @ truth_x
+        true = groups.tcp_to_base @ truth_x
         true[:, :3, 3] -= element_mm
         rel = np.swapaxes(partial[:, :3, :3], 1, 2) @ true[:, :3, :3]
         return Rotation.from_matrix(rel).as_rotvec()[:, 0]
@@ -148,9 +148,9 @@ class Scorer:
     """Scores an estimate of X (4x4, mm) against the truth: eq. 16-17 on error-free evaluation points (Base, mm),
     X's rotation/translation error, and optionally Table 1's internal/external precision on measured rows."""
 
-    def __init__(self, truth_x, element_mm, eval_base_to_tcp=None, eval_image_mm=None, internal=None, external=None):
+    def __init__(self, truth_x, element_mm, eval_tcp_to_base=None, eval_image_mm=None, internal=None, external=None):
         self.truth_x, self.c = truth_x, np.asarray(element_mm, float)
-        self.b, self.p = eval_base_to_tcp, eval_image_mm
+        self.b, self.p = eval_tcp_to_base, eval_image_mm
         self.internal, self.external = internal, external  # Observations with measured 3-D rows, or None
 
     def __call__(self, x: np.ndarray, internal: Observations | None = None) -> dict:
@@ -245,7 +245,7 @@ def _fig7(spec: dict, cfg: StudyConfig) -> list[dict]:
     ccfg = calibration_config(cfg, noise)
     obs_cal, obs_cal_ml = obs.select_poses(cal), obs_ml.select_poses(cal)
     m = np.isin(obs.pose, ev)
-    score = Scorer(x_true, truth.element_in_base_mm, obs.base_to_tcp_mm[m], truth.image_mm[m])
+    score = Scorer(x_true, truth.element_in_base_mm, obs.tcp_to_base_mm[m], truth.image_mm[m])
     rows = [_attempt("bxp", lambda: bxp_point(obs_cal, ccfg, 0).image_to_tcp, score),
             *_ml_rows(obs_cal, obs_cal_ml, ccfg, score, mean)]
     return rows + ([_bound_row(obs_cal, noise, score, bound_rng, cfg.bound_draws)] if dist == "normal" else [])
@@ -276,7 +276,7 @@ def _fig8(spec: dict, cfg: StudyConfig) -> list[dict]:
     ccfg = calibration_config(cfg, noise)
     obs_cal, obs_cal_ml = obs.select_poses(cal), obs_ml.select_poses(cal)
     m = np.isin(obs.pose, ev) & (obs.point == 0)
-    score = Scorer(x_true, truth.element_in_base_mm, obs.base_to_tcp_mm[m], truth.image_mm[m])
+    score = Scorer(x_true, truth.element_in_base_mm, obs.tcp_to_base_mm[m], truth.image_mm[m])
     rows = [_attempt(name, lambda name=name: calibrate(obs_cal, ccfg, name).image_to_tcp, score) for name in FIG8_METHODS]
     if seg > 0:  # evaluation only: the authors' start at the true rolls
         start = true_rolls(x_true, truth.element_in_base_mm)
@@ -319,41 +319,3 @@ def _table1(spec: dict, cfg: StudyConfig) -> list[dict]:
         out.append(_bound_row(obs_cal, noise, score, bound_rng, cfg.bound_draws))
         rows += [{"array": array, **r} for r in out]
     return rows
-
-
-def _acoustic(spec: dict, cfg: StudyConfig) -> list[dict]:
-    from .acoustic import acoustic_trial
-
-    return acoustic_trial(spec, cfg)
-
-
-def trial(spec: dict) -> dict:
-    """Run one trial. ``spec``: study (a SWEEPS name), seed, cell_id, repeat, the cell's parameters and
-    ``config`` (a StudyConfig dump; acoustic trials also ``full_config``). Returns ``{"key": ..., "rows": [...]}``,
-    one row per method (plus the bound), each with the spec's key and cell parameters."""
-    _single_threaded_blas()
-    cfg = StudyConfig.model_validate(spec["config"])
-    rows = {"fig7": _fig7, "fig8": _fig8, "table1": _table1, "acoustic": _acoustic}[spec["study"]](spec, cfg)
-    common = {k: v for k, v in spec.items() if k not in ("config", "full_config")}
-    return {"key": trial_key(spec), "rows": [{**common, **r} for r in rows]}
-
-
-def trial_key(spec: dict) -> tuple[int, int, int, int]:
-    return (SWEEPS.index(spec["study"]), int(spec["cell_id"]), int(spec["repeat"]), int(spec["seed"]))
-
-
-_BLAS_LIMITED = False
-
-
-def _single_threaded_blas() -> None:
-    """Trials are the unit of parallelism: one BLAS thread per trial, in every executor alike (Dask's workers
-    already run so), which also keeps every result bit-identical whatever runs it."""
-    global _BLAS_LIMITED
-    if _BLAS_LIMITED:
-        return
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - threadpoolctl comes with the [study] extra
-        return
-    threadpool_limits(1)
-    _BLAS_LIMITED = True

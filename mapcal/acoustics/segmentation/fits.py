@@ -1,0 +1,270 @@
+"""The fits of a chunk: RANSAC of the picks (line or circle of solutions), the robust per-array fit, and the
+linear / bi-plane pipeline of one chunk."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mapcal.acoustics import arrivals
+
+from .channels import _Channels
+from .geometry import _Line, _Points
+from .robust import _inverse, _irls, _main_cluster
+
+
+def _ransac_line(line: _Line, idx, d_c, strength, cfg, rng, tol_mm, min_score: int = 3, earliest: bool = False):
+    """Linear array: RANSAC over element pairs of the linearised model d² − a² = −2 a l + (l² + r²), then
+    least squares + Gauss-Newton on the consensus set. Returns θ = (l, r²) (A, 2) and ok (A,)."""
+    A, nc = d_c.shape
+    K = cfg.ransac_hypotheses
+    a = line.a[idx]
+    pool = strength > 0
+    npool = pool.sum(axis=1)
+    order = np.argsort(~pool, axis=1, kind="stable")  # pool members first
+    m = np.maximum(npool, 2)[:, None]
+    i = np.minimum((rng.random((A, K)) * m).astype(int), m - 1)
+    j = np.minimum((rng.random((A, K)) * (m - 1)).astype(int), m - 2)
+    j = j + (j >= i)
+    ei = np.take_along_axis(order, i, 1)
+    ej = np.take_along_axis(order, j, 1)
+    ai, aj = a[ei], a[ej]
+    di, dj = np.take_along_axis(d_c, ei, 1), np.take_along_axis(d_c, ej, 1)
+    bi, bj = di**2 - ai**2, dj**2 - aj**2
+    da = ai - aj
+    sep = np.abs(da) > 1e-9
+    l = np.where(sep, -(bi - bj) / (2 * np.where(sep, da, 1.0)), 0.0)
+    g = bi + 2 * ai * l - l**2
+    valid = sep & (npool[:, None] >= max(min_score, 2)) & (g >= cfg.min_range_mm**2)
+    theta = np.stack([l, np.maximum(g, 0.0)], axis=-1)  # (A, K, 2)
+    pred = np.sqrt((a - theta[..., :1]) ** 2 + theta[..., 1:2])  # (A, K, nc)
+    inl = (np.abs(pred - d_c[:, None, :]) < tol_mm) & pool[:, None, :]
+    tie = np.log1p(np.sum(inl * strength[:, None, :], axis=-1)) / np.log1p(np.sum(strength, axis=-1) + 1)[:, None]
+    score = np.where(valid, inl.sum(-1) + 0.5 * tie, -1)  # most inliers; ties: the stronger set
+    best = np.argmax(score, axis=1)
+    if earliest:  # arrivals: the earliest hypothesis with enough support, not the best-supported one
+        best = arrivals.earliest_hypothesis(inl.sum(-1), valid, pred, pool, best, inl)
+    rows = np.arange(A)
+    W = inl[rows, best].astype(float)
+    theta0 = theta[rows, best]
+    theta1, _, w1, ok1 = _irls(line, theta0, d_c, W, cfg, True, 1, iterations=4, idx=idx)
+    ok1 &= np.all(np.isfinite(theta1), axis=1)
+    ok = score[rows, best] >= min_score
+    return np.where(ok1[:, None], theta1, theta0), ok, W > 0
+
+
+def _ransac_circle(line: _Line, theta_line, elements, d_c, strength, tol_mm, n_cand: int = 8):
+    """Second array given the linear array's (l, r): the source is on the circle s(ψ) about the linear axis.
+    The sphere |s − e| = d of each of the ``n_cand`` strongest detections (strength (A, n) > 0) cuts the circle
+    in ≤ 2 points (candidate ψ); the candidate with the largest consensus, refined by Gauss-Newton in ψ on its
+    inliers, gives the 3-D start (A, 3), ok (A,) and the consensus set (A, n)."""
+    A, n = d_c.shape
+    pool = strength > 0
+    l = theta_line[:, 0]
+    r = np.sqrt(np.maximum(theta_line[:, 1], 1e-12))
+    kc = min(n_cand, n)
+    top = np.argpartition(-strength, kc - 1, axis=1)[:, :kc] if kc < n else np.broadcast_to(np.arange(n), (A, n))
+    rel = elements - line.centre
+    el, e1, e2 = rel @ line.u, rel @ line.n1, rel @ line.n2
+    rho, alpha = np.hypot(e1, e2), np.arctan2(e2, e1)
+    dt = np.take_along_axis(d_c, top, 1)
+    K = ((l[:, None] - el[top]) ** 2 + r[:, None] ** 2 + rho[top] ** 2 - dt**2) / (
+        2 * r[:, None] * np.maximum(rho[top], 1e-9))
+    reach = np.take_along_axis(pool, top, 1) & (np.abs(K) <= 1.0 + tol_mm / np.maximum(r[:, None], 1e-9))
+    acs = np.arccos(np.clip(K, -1.0, 1.0))
+    psi = np.concatenate([alpha[top] + acs, alpha[top] - acs], axis=1)  # (A, 2 kc)
+    cand_ok = np.concatenate([reach, reach], axis=1)
+    pts = line.point(l[:, None], r[:, None], psi)  # (A, C, 3)
+    d2 = np.sum(pts**2, -1)[..., None] + np.sum(elements**2, -1) - 2 * pts @ elements.T
+    dd = np.sqrt(np.maximum(d2, 0.0))
+    inl = (np.abs(dd - d_c[:, None, :]) < tol_mm) & pool[:, None, :]
+    score = np.where(cand_ok, inl.sum(-1), -1)
+    best = np.argmax(score, axis=1)
+    rows = np.arange(A)
+    ps = psi[rows, best]
+    W = inl[rows, best]
+    for _ in range(4):  # Gauss-Newton in ψ on the consensus set
+        p3 = line.point(l, r, ps)
+        diff = p3[:, None, :] - elements[None]
+        d = np.sqrt(np.sum(diff**2, -1))
+        ds = r[:, None] * (-np.sin(ps)[:, None] * line.n1 + np.cos(ps)[:, None] * line.n2)
+        jac = (diff @ ds[..., None])[..., 0] / np.maximum(d, 1e-9)
+        res = np.where(W, d_c - d, 0.0)
+        num = np.sum(W * jac * res, axis=1)
+        den = np.sum(W * jac * jac, axis=1)
+        ps = ps + np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+    ok = score[rows, best] >= 3
+    return line.point(l, r, ps), ok, W
+
+
+def _consistent(theta, theta_ref, cov_ref, n_sigmas: float) -> np.ndarray:
+    """(A,) whether θ lies within n_sigmas (Mahalanobis) of θ_ref under cov_ref."""
+    diff = theta - theta_ref
+    inv, good = _inverse(cov_ref)
+    m2 = np.einsum("ai,aij,aj->a", diff, np.where(good[:, None, None], inv, 0.0), diff)
+    return good & np.isfinite(m2) & (m2 <= n_sigmas**2)
+
+
+def _span(w: np.ndarray, margin: int) -> np.ndarray:
+    """(A, n) mask of the element index range of w > 0, widened by ``margin`` on both sides."""
+    A, n = w.shape
+    has = w > 0
+    first = np.where(has.any(1), np.argmax(has, axis=1), n)
+    last = np.where(has.any(1), n - 1 - np.argmax(has[:, ::-1], axis=1), -1)
+    idx = np.arange(n)
+    return (idx >= (first - margin)[:, None]) & (idx <= (last + margin)[:, None])
+
+
+class _ArrayFit:
+    """The fine stages of one array, shared by the linear array (model = the line, θ = (l, r²)) and the second
+    array (model = both arrays' elements, θ = s; the linear array's measurements ride along in ``d_other``)."""
+
+    def __init__(self, ch: _Channels, model, predict, ransac, cfg, rf, t0, noise, d_other=None, w_other=None):
+        self.ch, self.model, self.predict, self.ransac, self.cfg = ch, model, predict, ransac, cfg
+        self.rf, self.t0, self.noise = rf, t0, noise
+        self.d_other, self.w_other = d_other, w_other
+        self.g_index = 1 if isinstance(model, _Line) else None
+
+    def _kp(self, theta, s0):
+        ch = self.ch
+        return (self.predict(theta) / ch.c - self.t0[:, None]) * ch.fs - ch.tmpl.ref - s0
+
+    def _fit(self, theta, d, w, iterations=None):
+        if self.d_other is not None:
+            d, w = np.concatenate([self.d_other, d], axis=1), np.concatenate([self.w_other, w], axis=1)
+        theta, cov, wf, ok = _irls(self.model, theta, d, w, self.cfg, g_index=self.g_index, iterations=iterations)
+        return theta, cov, wf[:, -d.shape[1] + (0 if self.d_other is None else self.d_other.shape[1]) :], ok
+
+    def run(self, theta0, ok0):
+        ch, cfg, t0, noise = self.ch, self.cfg, self.t0, self.noise
+        n = self.rf.shape[1]
+        # 1. wide gate around the coarse prediction: envelope maxima, RANSAC on all picks, robust fit
+        z, env, s0, kp, inside = ch.windows(self.rf, t0, self.predict(theta0))
+        lag, amp, usable = ch.pick_envelope(env, kp, inside, cfg.gate_samples)
+        w = ch.weights(amp, noise, usable, cfg.element_snr_db, False) * ok0[:, None]
+        d = ch.distance(s0 + lag, t0)
+        theta_r, ok_r, inl = self.ransac(d, w)
+        w = w * _main_cluster(w * inl, cfg.aperture_gap)
+        theta1, _, w1, ok1 = self._fit(theta_r, d, w)
+        ok1 &= ok_r & ok0
+        # 2. windows re-centred where the fit moved the arrivals by more than half the gate
+        kp1 = self._kp(theta1, s0)
+        moved = ok1 & np.any((np.abs(kp1 - kp) > cfg.gate_samples / 2) & _span(w1, 2 * cfg.aperture_gap), axis=1)
+        if np.any(moved):
+            z2, env2, s02, _, ins2 = ch.windows(self.rf[moved], t0[moved], self.predict(theta1[moved]))
+            z[moved], env[moved], s0[moved], inside[moved] = z2, env2, s02, ins2
+            kp1 = self._kp(theta1, s0)
+        # 3. narrow gate around the fit: envelope picks of weaker elements too, robust refit (twice: the
+        #    aperture grows as the fit improves)
+        theta2, w2, ok2 = theta1, w1, ok1
+        for _ in range(2):
+            kp1 = self._kp(theta2, s0)
+            in1 = inside & (kp1 >= 1) & (kp1 <= ch.N - ch.tmpl.length - 1)
+            lag, amp, usable = ch.pick_envelope(env, kp1, in1, cfg.narrow_gate_samples)
+            w = ch.weights(amp, noise, usable, cfg.narrow_snr_db, False) * ok1[:, None]
+            w = w * _main_cluster(w * _span(w2, cfg.aperture_grow), cfg.aperture_gap)
+            d_env = ch.distance(s0 + lag, t0)
+            theta2, cov2, w2, ok2 = self._fit(theta2, d_env, w, iterations=min(cfg.iterations, 3))
+            ok2 &= ok1
+        # 4. phase passes: every element read at the fitted arrival (carrier phase), refit. The first pass reads
+        #    only the main-lobe core (amplitude within core_db of the strongest, around it: upright pulses); the
+        #    later ones the whole aperture, inverted side-lobe pulses allowed (polarity_flip).
+        theta, cov, wf, ok3, d = theta2, cov2, w2, ok2, d_env
+        amp_p, us_p = amp, usable
+        if cfg.subsample == "phase":
+            span = _span(w2, cfg.aperture_grow)
+            a_env = np.where(w2 > 0, amp, 0.0)
+            core = (a_env >= a_env.max(axis=1, keepdims=True) * 10 ** (-cfg.core_db / 20)) & (w2 > 0)
+            core &= _main_cluster(np.where(core, a_env, 0.0), cfg.aperture_gap)  # arrivals: bridge dead/weak elements
+            # the phase lattice is unambiguous only if the envelope fit predicts each core arrival to a fraction
+            # of a period (phase_pin_periods)
+            J = self.model.jacobian(theta2, np.maximum(self.model.predict(theta2), 1e-9))
+            J = J[:, -n:] if self.d_other is not None else J
+            sd_k = np.sqrt(np.maximum(np.einsum("anp,apq,anq->an", J, np.nan_to_num(cov2), J), 0)) * ch.fs / ch.c
+            pin = np.all(np.where(core, sd_k, 0.0) <= cfg.phase_pin_periods / ch.tmpl.f_bar, axis=1)
+            for i in range(cfg.phase_passes):
+                kp3 = self._kp(theta, s0)
+                in3 = inside & (kp3 >= 1) & (kp3 <= ch.N - ch.tmpl.length - 1)
+                first = i == 0 and cfg.phase_passes > 1
+                lag_p, amp_p, us_p = ch.pick_phase(z, kp3, in3, cfg.polarity_flip and not first)
+                w3 = ch.weights(amp_p, noise, us_p, cfg.phase_snr_db, True) * (core if first else span)
+                w3 = w3 * _main_cluster(w3, cfg.aperture_gap) * ok2[:, None]
+                d = ch.distance(s0 + lag_p, t0)
+                theta, cov, wf, ok3 = self._fit(theta, d, w3, iterations=min(cfg.iterations, 3))
+            # a phase fit that disagrees with the (unambiguous) envelope fit has slipped cycles: keep the latter
+            env = ~_consistent(theta, theta2, cov2, cfg.consistency_sigmas) | ~ok3 | ~pin
+            theta = np.where(env[:, None], theta2, theta)
+            cov = np.where(env[:, None, None], cov2, cov)
+            wf = np.where(env[:, None], w2, wf)
+            d = np.where(env[:, None], d_env, d)
+            ok3 = np.where(env, ok2, ok3)
+        return dict(theta=theta, cov=cov, w=wf, d=d, ok=ok3 & ok2, amp=amp_p, usable=us_p)
+
+
+def _linear_part(lin: _Channels, line: _Line, rf, t0, rng, cfg) -> dict:
+    """The linear array's stages for a chunk of acquisitions; a dict of per-acquisition arrays."""
+    tol = cfg.consensus_samples * lin.c / lin.fs
+    tol_fine = cfg.fine_consensus_samples * lin.c / lin.fs
+    d_c, strength, noise, snr_c = lin.detect(rf, t0)
+    # arrivals: hypotheses from each channel's strongest and earliest peak; the earliest consistent one is taken
+    theta_s, ok_s, inl_s = _ransac_line(line, lin.coarse_idx, d_c, strength, cfg, rng, tol, 2)
+    d_e, strength_e, no_moveout = lin.earliest
+    theta_e, ok_e, inl_e = _ransac_line(line, lin.coarse_idx, d_e, strength_e, cfg, rng, tol, 2, earliest=True)
+    choice = arrivals.choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, lin.coarse_idx, tol, d_e,
+                             strength_e > 0)
+    theta_c, ok_c = choice.theta, choice.ok
+    all_el = np.arange(line.n)
+    fit = _ArrayFit(lin, line, line.predict, lambda d, w: _ransac_line(line, all_el, d, w, cfg, rng, tol_fine),
+                    cfg, rf, t0, noise).run(theta_c, ok_c)
+    theta, cov, wf, d2 = fit["theta"], fit["cov"], fit["w"], fit["d"]
+    n_used = np.sum(wf > 0, axis=1)
+    amplitude, snr, sig = lin.summary(fit["amp"], fit["usable"], noise)
+    snr = np.where(np.isfinite(snr), snr, snr_c)
+    r = np.sqrt(np.maximum(theta[:, 1], 0.0))
+    sd_l = np.sqrt(np.abs(cov[:, 0, 0]))
+    sd_r = np.sqrt(np.abs(cov[:, 1, 1])) / np.maximum(2 * r, 1e-9)
+    ok = (fit["ok"] & (n_used >= cfg.min_elements) & (snr >= cfg.min_snr_db) & (np.fmax(sd_l, sd_r) <= cfg.max_sd_mm)
+          & (r >= cfg.min_range_mm) & (r <= cfg.max_range_mm) & np.all(np.isfinite(theta), axis=1))
+    return dict(theta=theta, cov=cov, ok=ok, n_used=n_used, amplitude=np.where(ok_c, amplitude, np.nan), snr_db=snr,
+                noise_sd=sig, dist=np.where(wf > 0, d2, np.nan), amp=np.where(fit["usable"], fit["amp"], np.nan),
+                w=wf, d=d2, quality=arrivals.quality(choice, no_moveout, rf) * ok,
+                competing=np.where((choice.competing & ok)[:, None], choice.theta_other, np.nan),
+                ambiguous=choice.ambiguous)
+
+
+def _segment_chunk(lin: _Channels, line: _Line, rf, t0, rng, cfg, cvx: _Channels | None, rf2, elements2,
+                   lin_full: _Channels | None = None, full_cfg=None):
+    """All stages for a chunk of acquisitions; returns a dict of per-acquisition arrays. ``lin_full``: retry the
+    linear array's acquisitions without an arrival with the coarse search on every element."""
+    out = _linear_part(lin, line, rf, t0, rng, cfg)
+    again = np.flatnonzero(~out["ok"] | out.pop("ambiguous"))  # arrivals: an under-supported earlier arrival too
+    if lin_full is not None and again.size:
+        p2 = _linear_part(lin_full, line, rf[again], t0[again], rng, full_cfg)
+        p2.pop("ambiguous")
+        take = again[p2["ok"]]
+        for k in out:
+            out[k][take] = p2[k][p2["ok"]]
+    theta, ok, wf, d2 = out["theta"], out["ok"], out.pop("w"), out.pop("d")
+    if cvx is None:
+        return out
+    tol = cfg.consensus_samples * lin.c / lin.fs
+    tol_fine = cfg.fine_consensus_samples * lin.c / lin.fs
+    # second array: circle-constrained coarse start, then the same fine stages in a joint 3-D fit
+    d_c2, strength2, noise2, snr_c2 = cvx.detect(rf2, t0)
+    d_c2, strength2 = cvx.earliest[0], cvx.earliest[1]  # arrivals: each channel's earliest peak, not its strongest
+    s_c, okc2, _ = _ransac_circle(line, theta, elements2[cvx.coarse_idx], d_c2, strength2, tol, 16)
+    okc2 &= ok
+    e2 = _Points(elements2)
+    pts = _Points(np.concatenate([line.elements, elements2]))
+    fit2 = _ArrayFit(cvx, pts, e2.predict, lambda d, w: _ransac_circle(line, theta, elements2, d, w, tol_fine), cfg,
+                     rf2, t0, noise2, d2, wf).run(s_c, okc2)
+    s, cov3, wf3, dc2 = fit2["theta"], fit2["cov"], fit2["w"], fit2["d"]
+    n2 = np.sum(wf3 > 0, axis=1)
+    amp_c, snr2, sig2 = cvx.summary(fit2["amp"], fit2["usable"], noise2)
+    snr2 = np.where(np.isfinite(snr2), snr2, snr_c2)
+    sd3 = np.sqrt(np.abs(np.diagonal(cov3, axis1=1, axis2=2))).max(axis=1)
+    is3d = (okc2 & fit2["ok"] & (n2 >= cfg.min_elements) & (sd3 <= cfg.max_sd_mm) & (snr2 >= cfg.min_snr_db)
+            & np.all(np.isfinite(s), axis=1))
+    out.update(s=s, cov3=cov3, is3d=is3d, n_used2=n2, amplitude2=np.where(okc2, amp_c, np.nan), snr2_db=snr2,
+               noise2_sd=sig2, dist2=np.where(wf3 > 0, dc2, np.nan),
+               amp2=np.where(fit2["usable"], fit2["amp"], np.nan), n_used3=out["n_used"] + n2)
+    return out
