@@ -22,6 +22,9 @@ NO_MOVEOUT = 4  # an arrival at the same time on most channels (feed-through) wa
 PULSE_MISMATCH = 8  # the data do not match the configured pulse (onset reference unreliable)
 FLAG_NAMES = {COMPETING: "competing", CLIPPED: "clipped", NO_MOVEOUT: "feedthrough", PULSE_MISMATCH: "pulse_mismatch"}
 
+_LOOK_BACK_MM = (1.5, 16.0)  # look-back: earlier ranges searched before the taken arrival (~1-11 µs in water)
+_LOOK_BACK_LATERAL_MM = 2.5  # look-back: lateral offsets searched (±, 0.5 mm steps)
+_LOOK_BACK_POWER = 4.5  # look-back: mean over the aperture of the best of 3 lags' power / noise (noise alone: 1.8)
 _NO_MOVEOUT_FRACTION = 0.7  # share of live coarse channels above threshold at one lag: no moveout
 _MIN_SUPPORT = 3  # coarse elements an earlier arrival needs to be taken (else: retried on every element)
 _SUPPORT_FRACTION = 0.3  # ... and this share of the competing arrival's support (a 2x stronger echo reaches
@@ -107,6 +110,8 @@ class Choice:
     support_other: np.ndarray
     earliest_taken: np.ndarray
     ambiguous: np.ndarray  # an earlier arrival fits but with too little support in the subset: retry on all elements
+    inliers: np.ndarray | None = None  # (A, nc) the taken hypothesis's supporting coarse elements
+    looked_back: np.ndarray | None = None  # (A,) the look-back moved the pick to an earlier, weaker arrival
 
 
 def choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, idx, tol_mm: float, d_e=None, pool_e=None) -> Choice:
@@ -140,7 +145,45 @@ def choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, idx, tol_mm: float,
         inside = (c > 0) & (c < c[:, -1:]) | inl
         ambiguous |= np.any(pool_e & inside & (d_e < d_taken - tol_mm), axis=1)
     return Choice(theta, ok_e | ok_s, competing, other, support, np.where(take_e, ns, ne), take_e,
-                  ambiguous)
+                  ambiguous, np.where(take_e[:, None], inl_e, inl_s))
+
+
+def look_back(choice: Choice, line, ch, min_range_mm: float) -> None:
+    """Delay-and-sum before the taken arrival: a direct wave too weak for the per-channel detection (element
+    tilted away, path shadowed) while its echo is detected. For ranges 1.5-16 mm shorter and lateral positions within
+    ±2.5 mm, the mean over the taken arrival's supporting elements of the decimated power at the predicted
+    lags (best of 3 neighbours, over the noise level); the earliest range where it reaches 4.5 (noise alone:
+    1.8 ± 0.6 for 5 elements) replaces the pick (in place), the original becomes the competing arrival."""
+    pw, noise, t0 = ch.power
+    A, nc, m = pw.shape
+    W = choice.inliers
+    n = W.sum(axis=1)
+    l, r = choice.theta[:, 0], np.sqrt(np.maximum(choice.theta[:, 1], 0.0))
+    step = 0.5 * ch.dec * ch.c / ch.fs
+    dr = np.arange(_LOOK_BACK_MM[0], _LOOK_BACK_MM[1] + step, step)
+    dl = np.arange(-_LOOK_BACK_LATERAL_MM, _LOOK_BACK_LATERAL_MM + 1e-9, 0.5)
+    r2 = r[:, None] - dr  # (A, K) candidate ranges
+    l2 = l[:, None] + dl  # (A, L) candidate lateral positions (an image source sits off the direct one's line)
+    a = line.a[ch.coarse_idx]
+    d = np.sqrt((a - l2[:, :, None, None]) ** 2 + np.maximum(r2, 0.0)[:, None, :, None] ** 2)  # (A, L, K, nc)
+    k = np.rint(ch.decimated_lag(d, t0)).astype(np.int64)
+    base = ((np.arange(A)[:, None] * nc + np.arange(nc)) * m)[:, None, None, :]
+    flat = pw.reshape(-1)
+    best = np.zeros(d.shape, np.float32)
+    for o in (-1, 0, 1):
+        np.maximum(best, flat[base + np.clip(k + o, 0, m - 1)], out=best)
+    stat = np.einsum("alkn,an->alk", best, W.astype(np.float32)) / (np.maximum(n, 1) * noise)[:, None, None]
+    hit = (stat >= _LOOK_BACK_POWER) & (r2 >= min_range_mm)[:, None, :] & ((n >= _MIN_SUPPORT) & choice.ok)[:, None, None]
+    hit_k = hit.any(axis=1)  # (A, K)
+    found = hit_k.any(axis=1)
+    j = dr.size - 1 - np.argmax(hit_k[:, ::-1], axis=1)  # the earliest (largest dr) hit
+    rows = np.arange(A)
+    i = np.argmax(np.where(hit[rows, :, j], stat[rows, :, j], -1.0), axis=1)
+    theta_new = np.stack([l2[rows, i], np.maximum(r - dr[j], 0.0) ** 2], axis=1)
+    choice.theta_other = np.where(found[:, None], choice.theta, choice.theta_other)
+    choice.competing = choice.competing | found
+    choice.theta = np.where(found[:, None], theta_new, choice.theta)
+    choice.looked_back = found
 
 
 def quality(choice: Choice, no_moveout: np.ndarray, rf: np.ndarray) -> np.ndarray:

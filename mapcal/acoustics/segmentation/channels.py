@@ -51,6 +51,11 @@ class _Channels:
             wgt[-1] = 1.0
         self.H_fine = (np.conj(Hn) * wgt).astype(np.complex64)
 
+    def decimated_lag(self, d_mm, t0):
+        """Decimated template-start lag (float) of a one-way path d (A, …) mm; the inverse of ``distance``."""
+        t0 = np.reshape(t0, (-1,) + (1,) * (np.ndim(d_mm) - 1))
+        return ((d_mm / self.c - t0) * self.fs - self.tmpl.ref) / self.dec
+
     def distance(self, lag, t0):
         """One-way path (mm) of a template-start lag (samples from sample 0)."""
         return self.c * (t0[:, None] + (lag + self.tmpl.ref) / self.fs)
@@ -120,6 +125,7 @@ class _Channels:
         peak_amp = np.sqrt(y0.max(axis=1)) / tmpl.e2
         snr = 20 * np.log10(np.maximum(peak_amp, 1e-30) / np.sqrt(noise / (2 * tmpl.e2)))
         self.earliest = (self.distance(lag_e, t0), np.where(pool_e, ratio_e, 0.0), no_moveout)
+        self.power = (pw, noise / scale, t0)  # arrivals: decimated |z|² and its noise level, for the look-back
         return self.distance(lag, t0), np.where(pool, ratio, 0.0), noise, snr
 
     def windows(self, rf: np.ndarray, t0: np.ndarray, d_pred: np.ndarray):
