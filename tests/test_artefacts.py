@@ -196,3 +196,19 @@ def test_rmse_within_1_5x_the_cramer_rao_bound_with_artefacts():
     rmse_rng = np.sqrt(np.mean((r.range_mm[r.ok] - np.hypot(p[1], p[2])) ** 2))
     assert rmse_lat <= 1.5 * bound.sd_lateral_mm[0], (rmse_lat, bound.sd_lateral_mm[0])
     assert rmse_rng <= 1.5 * bound.sd_range_mm[0], (rmse_rng, bound.sd_range_mm[0])
+
+
+def test_segment_explain_draws_the_candidates(tmp_path, capsys):
+    from mapcal.cli import main
+
+    cfg = config_from_dict({"acquisition": {"full_scale_headroom_db": HEADROOM},
+                            "acoustics": {**REALISTIC, "element_echo_delay_s": 5e-6, "element_echo_gain": 2.0}})
+    cd = synthesize(np.array([[3.0, 30.0, 0.2]]), cfg, np.random.default_rng(0), source_axis_in_image=FACING_PROBE)
+    cd.save(tmp_path / "a.npz")
+    png = tmp_path / "x.png"
+    assert main(["segment", str(tmp_path / "a.npz"), "--explain", "0", "--png", str(png)]) == 0
+    err = capsys.readouterr().err
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    assert "earliest arrival" in err and "competing: lateral" in err and "range 37.4" in err
+    assert main(["segment", str(tmp_path / "a.npz"), "--explain", "5", "--png", str(tmp_path / "y.png")]) == 2
+    assert "acquisitions 0..0" in capsys.readouterr().err

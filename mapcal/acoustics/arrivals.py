@@ -22,6 +22,8 @@ NO_MOVEOUT = 4  # an arrival at the same time on most channels (feed-through) wa
 PULSE_MISMATCH = 8  # the data do not match the configured pulse (onset reference unreliable)
 FLAG_NAMES = {COMPETING: "competing", CLIPPED: "clipped", NO_MOVEOUT: "feedthrough", PULSE_MISMATCH: "pulse_mismatch"}
 
+RECORDER: list | None = None  # set to [] to collect each coarse decision (``mapcal segment --explain``)
+
 _LOOK_BACK_MM = (1.5, 16.0)  # look-back: earlier ranges searched before the taken arrival (~1-11 µs in water)
 _LOOK_BACK_LATERAL_MM = 2.5  # look-back: lateral offsets searched (±, 0.5 mm steps)
 _LOOK_BACK_POWER = 4.5  # look-back: mean over the aperture of the best of 3 lags' power / noise (noise alone: 1.8)
@@ -116,7 +118,7 @@ class Choice:
 
 def choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, idx, tol_mm: float, d_e=None, pool_e=None) -> Choice:
     """Between the hypothesis fitted to each channel's earliest peak (e) and to its strongest peak (s): the
-    earlier one (smaller predicted path on the elements either supports) when it has at least 3 and half the
+    earlier one (smaller predicted path on the elements either supports) when it has at least 3 and 30 % of the
     other's supporting elements; the other is reported as competing when both fit and they differ."""
     ne, ns = inl_e.sum(axis=1), inl_s.sum(axis=1)
     both = ok_e & ok_s
@@ -184,6 +186,13 @@ def look_back(choice: Choice, line, ch, min_range_mm: float) -> None:
     choice.competing = choice.competing | found
     choice.theta = np.where(found[:, None], theta_new, choice.theta)
     choice.looked_back = found
+    if RECORDER is not None:
+        RECORDER.append(dict(coarse_idx=ch.coarse_idx, theta=choice.theta.copy(), theta_other=choice.theta_other.copy(),
+                             competing=choice.competing.copy(), earliest_taken=choice.earliest_taken.copy(),
+                             looked_back=found.copy(), ambiguous=choice.ambiguous.copy(), support=choice.support.copy(),
+                             support_other=choice.support_other.copy(), d_earliest=ch.earliest[0].copy(),
+                             pool_earliest=ch.earliest[1] > 0, no_moveout=ch.earliest[2].copy(),
+                             d_strongest=ch.strongest[0].copy(), pool_strongest=ch.strongest[1] > 0))
 
 
 def quality(choice: Choice, no_moveout: np.ndarray, rf: np.ndarray) -> np.ndarray:

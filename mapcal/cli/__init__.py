@@ -157,6 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("npz", help="channel data file (see README, 'Channel data')")
     p.add_argument("--out", help="CSV to write (default: stdout)")
     p.add_argument("--config", help="TOML config with segmentation settings")
+    p.add_argument("--explain", type=int, metavar="ACQ", help="draw acquisition ACQ's channel data with every "
+                   "candidate arrival, the chosen one and why, as a PNG (--png, default explain-ACQ.png)")
+    p.add_argument("--png", help="PNG to write with --explain")
     p.set_defaults(func=_cmd("segment", "segment_command"))
 
     p = sub.add_parser("study", help="the paper's simulation study (Figs 7-8, a Table 1 analogue) with mapcal's estimators "

@@ -15,6 +15,14 @@ def segment_command(args) -> int:
         output_file(args.out)
     settings = load_settings(getattr(args, "config", None))
     data = ChannelData.load(args.npz)
+    if getattr(args, "explain", None) is not None:
+        from mapcal.outputs.explain import explain  # noqa: PLC0415
+
+        png = args.png or f"explain-{args.explain}.png"
+        output_file(png)
+        print(explain(data, args.explain, settings, png), file=sys.stderr)
+        print(f"segment: acquisition {args.explain} explained -> {png}", file=sys.stderr)
+        return 0
     result = segment(data, settings)
     text = result_to_csv(result)
     if getattr(args, "out", None):

@@ -126,6 +126,7 @@ class _Channels:
         snr = 20 * np.log10(np.maximum(peak_amp, 1e-30) / np.sqrt(noise / (2 * tmpl.e2)))
         self.earliest = (self.distance(lag_e, t0), np.where(pool_e, ratio_e, 0.0), no_moveout)
         self.power = (pw, noise / scale, t0)  # arrivals: decimated |z|² and its noise level, for the look-back
+        self.strongest = (self.distance(lag, t0), np.where(pool, ratio, 0.0))  # for --explain
         return self.distance(lag, t0), np.where(pool, ratio, 0.0), noise, snr
 
     def windows(self, rf: np.ndarray, t0: np.ndarray, d_pred: np.ndarray):
