@@ -425,6 +425,8 @@ class SegmentationConfig(Section):
     min_snr_db: float = Field(6.0, ge=-20, le=80, description="acquisition SNR (strongest channel) for an arrival")
     max_sd_mm: float = Field(0.15, gt=0, le=100, description="no arrival if the fit's lateral or range SD exceeds this")
     # other
+    look_back: bool = Field(False, description="delay-and-sum search for a weak direct wave before the taken arrival "
+                            "(mapcal.acoustics.arrivals.look_back; experimental: off, it still makes false early picks)")
     retry_all_elements: bool = Field(True, description="redo acquisitions without an arrival with a full coarse search")
     biplane: bool = Field(True, description="use rf2/elements2_mm when present")
     seed: int = Field(0, description="seed of the RANSAC sampling")

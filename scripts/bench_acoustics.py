@@ -198,6 +198,48 @@ def amplitude_elevation(snrs, n):
     return rows
 
 
+SIM_TOML = Path(__file__).resolve().parents[1] / "configs" / "sim.toml"
+
+
+def artefacts_bench(n_single: int, n_draws: int):
+    """Issue 16: one acquisition at a time beside batches, clean and with configs/sim.toml's [acoustics]; RMSE
+    against the bound at 20 dB with and without the artefacts (the bound of this probe's channel gains)."""
+    import tomllib  # noqa: PLC0415
+
+    from envs.artefacts import channel_properties  # noqa: PLC0415
+
+    art = tomllib.loads(SIM_TOML.read_text())["acoustics"]
+    rows = []
+    for name, acoustics in (("clean", {}), ("artefacts", art)):
+        cfg = config_from_dict({"acquisition": {"snr_db": 20.0}, "acoustics": acoustics})
+        rng = np.random.default_rng(0)
+        src = np.c_[rng.uniform(-1, 1, n_single), rng.uniform(10, 60, n_single), rng.uniform(-1, 1, n_single)]
+        cd = synthesize(src, cfg, np.random.default_rng(1), source_axis_in_image=FACING_PROBE)
+        singles = [type(cd)(**{**cd.__dict__, "rf": cd.rf[i : i + 1], "rf2": cd.rf2[i : i + 1]}) for i in range(n_single)]
+        segment(singles[0])
+        cpu_1, _ = best_of(lambda: [segment(x) for x in singles], 2)
+        cpu_b, _ = best_of(lambda: segment(cd), 2)
+        p = np.array([3.0, 35.0, 0.4])
+        base = config_from_dict({"acquisition": {"snr_db": 0.0}, "probe": {"biplane": False}})
+        am0 = amplitude_model(p[None], base, FACING_PROBE)
+        snr0 = 20 * np.log10(am0.linear.max() / am0.noise_sigma)
+        cfg2 = config_from_dict({"acquisition": {"snr_db": float(20.0 - snr0)}, "probe": {"biplane": False},
+                                 "acoustics": acoustics})
+        cd2 = synthesize(np.repeat(p[None], n_draws, 0), cfg2, np.random.default_rng(7), source_axis_in_image=FACING_PROBE)
+        r = segment(cd2)
+        am = amplitude_model(p[None], cfg2, FACING_PROBE)
+        gains = channel_properties(128, cfg2.acoustics, 0).gain if acoustics else 1.0
+        b = localisation_crlb(p, cd2.elements_mm, am.linear * gains, am.noise_sigma, fs=cd2.fs, sos=cd2.sos,
+                              pulse=cd2.pulse)
+        lat = np.sqrt(np.mean((r.lateral_mm[r.ok] - p[0]) ** 2))
+        rng_ = np.sqrt(np.mean((r.range_mm[r.ok] - np.hypot(p[1], p[2])) ** 2))
+        rows.append({"data": name, "one_at_a_time_acq_per_s": n_single / cpu_1, "batch_acq_per_s": n_single / cpu_b,
+                     "one_at_a_time_ms": 1e3 * cpu_1 / n_single, "detected_20db": float(r.ok.mean()),
+                     "lateral_rmse_um": 1e3 * lat, "lateral_crlb_um": 1e3 * b.sd_lateral_mm[0],
+                     "range_rmse_um": 1e3 * rng_, "range_crlb_um": 1e3 * b.sd_range_mm[0]})
+    return rows
+
+
 def fmt(v, nd=1):
     return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{nd}f}"
 
@@ -206,11 +248,38 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer draws (a smoke run)")
     ap.add_argument("--out", default="bench-out/acoustics.json")
+    ap.add_argument("--timing", nargs="*", default=[], metavar="LABEL=RUN/timing.json",
+                    help="rehearsals' time splits to print side by side (e.g. before=/tmp/r-before/timing.json)")
+    ap.add_argument("--only-artefacts", action="store_true", help="only the issue-16 section (artefacts, speed)")
     args = ap.parse_args(argv)
     q = args.quick
     snrs = [10.0, 15.0, 20.0, 25.0, 30.0, 40.0]
     t_start = time.perf_counter()
-    out = {"machine": {"python": platform.python_version(), "numpy": np.__version__, "cpu": platform.processor(),
+    art = artefacts_bench(16 if q else 64, 40 if q else 120)
+    print("one acquisition at a time beside a batch (both arrays, 2048 samples, one core CPU time; goal >= 500/s):")
+    print("  data      | one at a time acq/s (ms) | batch acq/s | 20 dB at (3, 35, 0.4): lateral RMSE / CRLB µm |"
+          " range RMSE / CRLB µm")
+    for r in art:
+        print(f"  {r['data']:9s} | {r['one_at_a_time_acq_per_s']:8.0f} ({r['one_at_a_time_ms']:5.1f})        |"
+              f" {r['batch_acq_per_s']:11.0f} | {r['lateral_rmse_um']:6.2f} / {r['lateral_crlb_um']:5.2f} "
+              f"({r['lateral_rmse_um'] / r['lateral_crlb_um']:.2f})                 | {r['range_rmse_um']:5.2f} / "
+              f"{r['range_crlb_um']:5.2f} ({r['range_rmse_um'] / r['range_crlb_um']:.2f})")
+    timings = {}
+    for item in args.timing:
+        label, _, path = item.partition("=")
+        import json  # noqa: PLC0415
+
+        timings[label] = json.loads(Path(path).read_text())
+    if timings:
+        keys = sorted({k for t in timings.values() for k in t}, key=lambda k: (k == "total", k))
+        print("\nrehearsal time split (s): " + " | ".join(timings))
+        for k in keys:
+            print(f"  {k:26s} " + " | ".join(f"{t.get(k, float('nan')):7.1f}" for t in timings.values()))
+    if args.only_artefacts:
+        atomic_write_json(args.out, {"artefacts": art, "rehearsal_timing": timings})
+        print(f"\nwrote {args.out}")
+        return 0
+    out = {"artefacts": art, "rehearsal_timing": timings, "machine": {"python": platform.python_version(), "numpy": np.__version__, "cpu": platform.processor(),
                        "threads": 1},
            "throughput": throughput(64 if q else 256)}
     tp = out["throughput"]

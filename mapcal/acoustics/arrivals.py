@@ -26,7 +26,8 @@ RECORDER: list | None = None  # set to [] to collect each coarse decision (``map
 
 _LOOK_BACK_MM = (1.5, 16.0)  # look-back: earlier ranges searched before the taken arrival (~1-11 µs in water)
 _LOOK_BACK_LATERAL_MM = 2.5  # look-back: lateral offsets searched (±, 0.5 mm steps)
-_LOOK_BACK_POWER = 4.5  # look-back: mean over the aperture of the best of 3 lags' power / noise (noise alone: 1.8)
+_LOOK_BACK_POWER = 3.5  # look-back: mean over the aperture of the best of 3 lags' power / noise (noise alone: 1.8)
+_LOOK_BACK_CLIP = 6.0  # ... each element's ratio clipped at this
 _NO_MOVEOUT_FRACTION = 0.7  # share of live coarse channels above threshold at one lag: no moveout
 _MIN_SUPPORT = 3  # coarse elements an earlier arrival needs to be taken (else: retried on every element)
 _SUPPORT_FRACTION = 0.3  # ... and this share of the competing arrival's support (a 2x stronger echo reaches
@@ -150,14 +151,18 @@ def choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, idx, tol_mm: float,
                   ambiguous, np.where(take_e[:, None], inl_e, inl_s))
 
 
-def look_back(choice: Choice, line, ch, min_range_mm: float) -> None:
+def look_back(choice: Choice, line, ch, min_range_mm: float, enabled: bool = True) -> None:
     """Delay-and-sum before the taken arrival: a direct wave too weak for the per-channel detection (element
     tilted away, path shadowed) while its echo is detected. For ranges 1.5-16 mm shorter and lateral positions within
     ±2.5 mm, the mean over the taken arrival's supporting elements of the decimated power at the predicted
-    lags (best of 3 neighbours, over the noise level); the earliest range where it reaches 4.5 (noise alone:
-    1.8 ± 0.6 for 5 elements) replaces the pick (in place), the original becomes the competing arrival."""
+    lags (best of 3 neighbours, over the noise level, clipped at 6), on curves that stay >= 1 mm before the
+    taken one; the earliest range where it reaches 3.5 (noise alone: 1.8 ± 0.6 for 5 elements) replaces the pick (in place), the original becomes the competing arrival."""
     pw, noise, t0 = ch.power
     A, nc, m = pw.shape
+    if not enabled:
+        choice.looked_back = np.zeros(A, bool)
+        _record(choice, ch)
+        return
     W = choice.inliers
     n = W.sum(axis=1)
     l, r = choice.theta[:, 0], np.sqrt(np.maximum(choice.theta[:, 1], 0.0))
@@ -174,8 +179,13 @@ def look_back(choice: Choice, line, ch, min_range_mm: float) -> None:
     best = np.zeros(d.shape, np.float32)
     for o in (-1, 0, 1):
         np.maximum(best, flat[base + np.clip(k + o, 0, m - 1)], out=best)
-    stat = np.einsum("alkn,an->alk", best, W.astype(np.float32)) / (np.maximum(n, 1) * noise)[:, None, None]
-    hit = (stat >= _LOOK_BACK_POWER) & (r2 >= min_range_mm)[:, None, :] & ((n >= _MIN_SUPPORT) & choice.ok)[:, None, None]
+    # per-element power over noise, clipped (one strong element must not carry the mean), and only where the
+    # candidate curve stays >= 1 mm before the taken arrival on every supporting element (no crossing)
+    ratio = np.minimum(best / noise[:, None, None, None], _LOOK_BACK_CLIP)
+    stat = np.einsum("alkn,an->alk", ratio, W.astype(np.float32)) / np.maximum(n, 1)[:, None, None]
+    d_taken = np.sqrt((a - l[:, None]) ** 2 + r[:, None] ** 2)[:, None, None, :]
+    apart = np.all((d_taken - d >= _LOOK_BACK_MM[0] - 0.5) | ~W[:, None, None, :], axis=-1)
+    hit = (stat >= _LOOK_BACK_POWER) & apart & (r2 >= min_range_mm)[:, None, :] & ((n >= _MIN_SUPPORT) & choice.ok)[:, None, None]
     hit_k = hit.any(axis=1)  # (A, K)
     found = hit_k.any(axis=1)
     j = dr.size - 1 - np.argmax(hit_k[:, ::-1], axis=1)  # the earliest (largest dr) hit
@@ -186,10 +196,14 @@ def look_back(choice: Choice, line, ch, min_range_mm: float) -> None:
     choice.competing = choice.competing | found
     choice.theta = np.where(found[:, None], theta_new, choice.theta)
     choice.looked_back = found
+    _record(choice, ch)
+
+
+def _record(choice: Choice, ch) -> None:
     if RECORDER is not None:
         RECORDER.append(dict(coarse_idx=ch.coarse_idx, theta=choice.theta.copy(), theta_other=choice.theta_other.copy(),
                              competing=choice.competing.copy(), earliest_taken=choice.earliest_taken.copy(),
-                             looked_back=found.copy(), ambiguous=choice.ambiguous.copy(), support=choice.support.copy(),
+                             looked_back=choice.looked_back.copy(), ambiguous=choice.ambiguous.copy(), support=choice.support.copy(),
                              support_other=choice.support_other.copy(), d_earliest=ch.earliest[0].copy(),
                              pool_earliest=ch.earliest[1] > 0, no_moveout=ch.earliest[2].copy(),
                              d_strongest=ch.strongest[0].copy(), pool_strongest=ch.strongest[1] > 0))

@@ -211,7 +211,7 @@ def _linear_part(lin: _Channels, line: _Line, rf, t0, rng, cfg) -> dict:
     theta_e, ok_e, inl_e = _ransac_line(line, lin.coarse_idx, d_e, strength_e, cfg, rng, tol, 2, earliest=True)
     choice = arrivals.choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, lin.coarse_idx, tol, d_e,
                              strength_e > 0)
-    arrivals.look_back(choice, line, lin, cfg.min_range_mm)  # a weak direct wave before the taken arrival
+    arrivals.look_back(choice, line, lin, cfg.min_range_mm, cfg.look_back)  # a weak direct wave before the taken one
     theta_c, ok_c = choice.theta, choice.ok
     all_el = np.arange(line.n)
     fit = _ArrayFit(lin, line, line.predict, lambda d, w: _ransac_line(line, all_el, d, w, cfg, rng, tol_fine),
