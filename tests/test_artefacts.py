@@ -22,7 +22,8 @@ from mapcal.acoustics.segmentation import localisation_crlb, segment
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = tomllib.loads((ROOT / "configs" / "sim.toml").read_text())
-REALISTIC = SIM["acoustics"]  # the defaults of the rehearsal
+# the rehearsal's artefacts, plus the image sources and shadowing it leaves off (configs/sim.toml says why)
+REALISTIC = {**SIM["acoustics"], "image_sources": True, "shadow_tilt_deg": 8.0}
 HEADROOM = SIM["acquisition"]["full_scale_headroom_db"]
 FACING_PROBE = np.array([0.0, -1.0, 0.0])
 # field of view: depth 10-60 mm, lateral ±15 mm, elevation 0 to ±2 mm
