@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.fft as sfft
 
+from mapcal.acoustics import arrivals
 from mapcal.config import SegmentationConfig
 
 from .robust import _gather
@@ -50,6 +51,11 @@ class _Channels:
             wgt[-1] = 1.0
         self.H_fine = (np.conj(Hn) * wgt).astype(np.complex64)
 
+    def decimated_lag(self, d_mm, t0):
+        """Decimated template-start lag (float) of a one-way path d (A, …) mm; the inverse of ``distance``."""
+        t0 = np.reshape(t0, (-1,) + (1,) * (np.ndim(d_mm) - 1))
+        return ((d_mm / self.c - t0) * self.fs - self.tmpl.ref) / self.dec
+
     def distance(self, lag, t0):
         """One-way path (mm) of a template-start lag (samples from sample 0)."""
         return self.c * (t0[:, None] + (lag + self.tmpl.ref) / self.fs)
@@ -76,30 +82,51 @@ class _Channels:
         lag_hi = ((self.max_distance_mm / c - t0) * fs - tmpl.ref) / self.dec
         k_lo = int(np.clip(np.ceil(lag_lo.min()), 1, m - 2))
         k_hi = int(np.clip(np.floor(lag_hi.max()), k_lo, m - 2))
+        # arrivals: the last template length of lags wraps around to the record's start (circular correlation:
+        # the feed-through would reappear there)
+        k_hi = max(k_lo, min(k_hi, int(np.floor((self.S - tmpl.length) / self.dec)) - 1))
         seg = pw[..., k_lo : k_hi + 1]
         if np.ptp(t0) > 0:  # per-acquisition gates differ: mask the rest
             kk_ = np.arange(k_lo, k_hi + 1)
             g = (kk_ >= lag_lo[:, None]) & (kk_ <= lag_hi[:, None])
             seg = np.where(g[:, None, :], seg, -1.0)
-        k = np.argmax(seg, axis=-1) + k_lo  # (A, nc)
-        kk = k[..., None]
-        y0, ym, yp = (np.take_along_axis(pw, kk + o, -1)[..., 0].astype(np.float64) for o in (0, -1, 1))
-        lm, l0, lp = (np.log(np.maximum(v, 1e-30)) for v in (ym, y0, yp))
-        den = lm - 2 * l0 + lp
-        frac = np.clip(np.where(den < 0, 0.5 * (lm - lp) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
-        lag = (k + frac) * self.dec
-        # noise: mean power away from the peak (one pulse per channel), median over the subset
-        w = int(np.ceil(2 * tmpl.length / self.dec)) + 1
-        near = np.clip(k[..., None] + np.arange(-w, w + 1), 0, m - 1)
-        tot = pw.sum(-1).astype(np.float64) - np.take_along_axis(pw, near, -1).sum(-1)
-        noise = np.median(tot / (m - 2 * w - 1), axis=1) * scale / self.band_fraction
-        floor = 2 * tmpl.e2 * (1 / 12 if rf.dtype.kind in "iu" else 1e-24 * float(y0.max(initial=1e-30)) * scale)
+        # arrivals: noise from the median power (robust to echoes and feed-through), no-moveout lags removed,
+        # the earliest peak per channel beside the strongest (mapcal.arrivals)
+        noise = arrivals.noise_power(pw) * scale / self.band_fraction
+        floor = 2 * tmpl.e2 * (1 / 12 if rf.dtype.kind in "iu" else 1e-24 * float(pw.max(initial=1e-30)) * scale)
         noise = np.maximum(noise, floor)  # at least the quantisation noise
-        y0 = y0 * scale
+        thr = 10 ** (cfg.detect_db / 10) * noise / scale
+        above = pw >= thr[:, None, None].astype(np.float32)
+        live = np.any(pw[..., ::8] > 0, axis=-1)
+        w = int(np.ceil(2 * tmpl.length / self.dec)) + 1
+        flat = arrivals.no_moveout_mask(above, live, w)
+        no_moveout = flat[:, k_lo : k_hi + 1].any(axis=1)
+        if no_moveout.any():
+            pw = np.where(flat[:, None, :], np.float32(0.0), pw)
+            above &= ~flat[:, None, :]
+            seg = np.where(flat[:, None, k_lo : k_hi + 1], -1.0, seg)
+        k = np.argmax(seg, axis=-1) + k_lo  # (A, nc) strongest
+        k_e, found_e = arrivals.earliest_peaks(pw, above, k_lo, k_hi, w)
+
+        def refine(k):
+            kk = k[..., None]
+            y0, ym, yp = (np.take_along_axis(pw, kk + o, -1)[..., 0].astype(np.float64) for o in (0, -1, 1))
+            lm, l0, lp = (np.log(np.maximum(v, 1e-30)) for v in (ym, y0, yp))
+            den = lm - 2 * l0 + lp
+            frac = np.clip(np.where(den < 0, 0.5 * (lm - lp) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
+            return (k + frac) * self.dec, y0 * scale
+
+        lag, y0 = refine(k)
+        lag_e, y0_e = refine(k_e)
         ratio = y0 / noise[:, None]
         pool = ratio >= 10 ** (cfg.detect_db / 10)
+        ratio_e = y0_e / noise[:, None]
+        pool_e = found_e & (ratio_e >= 10 ** (cfg.detect_db / 10))
         peak_amp = np.sqrt(y0.max(axis=1)) / tmpl.e2
         snr = 20 * np.log10(np.maximum(peak_amp, 1e-30) / np.sqrt(noise / (2 * tmpl.e2)))
+        self.earliest = (self.distance(lag_e, t0), np.where(pool_e, ratio_e, 0.0), no_moveout)
+        self.power = (pw, noise / scale, t0)  # arrivals: decimated |z|² and its noise level, for the look-back
+        self.strongest = (self.distance(lag, t0), np.where(pool, ratio, 0.0))  # for --explain
         return self.distance(lag, t0), np.where(pool, ratio, 0.0), noise, snr
 
     def windows(self, rf: np.ndarray, t0: np.ndarray, d_pred: np.ndarray):

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from mapcal.acoustics import arrivals
+
 from .channels import _Channels
 from .geometry import _Line, _Points
 from .robust import _inverse, _irls, _main_cluster
 
 
-def _ransac_line(line: _Line, idx, d_c, strength, cfg, rng, tol_mm, min_score: int = 3):
+def _ransac_line(line: _Line, idx, d_c, strength, cfg, rng, tol_mm, min_score: int = 3, earliest: bool = False):
     """Linear array: RANSAC over element pairs of the linearised model d² − a² = −2 a l + (l² + r²), then
     least squares + Gauss-Newton on the consensus set. Returns θ = (l, r²) (A, 2) and ok (A,)."""
     A, nc = d_c.shape
@@ -39,6 +41,8 @@ def _ransac_line(line: _Line, idx, d_c, strength, cfg, rng, tol_mm, min_score: i
     tie = np.log1p(np.sum(inl * strength[:, None, :], axis=-1)) / np.log1p(np.sum(strength, axis=-1) + 1)[:, None]
     score = np.where(valid, inl.sum(-1) + 0.5 * tie, -1)  # most inliers; ties: the stronger set
     best = np.argmax(score, axis=1)
+    if earliest:  # arrivals: the earliest hypothesis with enough support, not the best-supported one
+        best = arrivals.earliest_hypothesis(inl.sum(-1), valid, pred, pool, best, inl)
     rows = np.arange(A)
     W = inl[rows, best].astype(float)
     theta0 = theta[rows, best]
@@ -170,7 +174,7 @@ class _ArrayFit:
             span = _span(w2, cfg.aperture_grow)
             a_env = np.where(w2 > 0, amp, 0.0)
             core = (a_env >= a_env.max(axis=1, keepdims=True) * 10 ** (-cfg.core_db / 20)) & (w2 > 0)
-            core &= _main_cluster(np.where(core, a_env, 0.0), 0)
+            core &= _main_cluster(np.where(core, a_env, 0.0), cfg.aperture_gap)  # arrivals: bridge dead/weak elements
             # the phase lattice is unambiguous only if the envelope fit predicts each core arrival to a fraction
             # of a period (phase_pin_periods)
             J = self.model.jacobian(theta2, np.maximum(self.model.predict(theta2), 1e-9))
@@ -201,7 +205,14 @@ def _linear_part(lin: _Channels, line: _Line, rf, t0, rng, cfg) -> dict:
     tol = cfg.consensus_samples * lin.c / lin.fs
     tol_fine = cfg.fine_consensus_samples * lin.c / lin.fs
     d_c, strength, noise, snr_c = lin.detect(rf, t0)
-    theta_c, ok_c, _ = _ransac_line(line, lin.coarse_idx, d_c, strength, cfg, rng, tol, 2)
+    # arrivals: hypotheses from each channel's strongest and earliest peak; the earliest consistent one is taken
+    theta_s, ok_s, inl_s = _ransac_line(line, lin.coarse_idx, d_c, strength, cfg, rng, tol, 2)
+    d_e, strength_e, no_moveout = lin.earliest
+    theta_e, ok_e, inl_e = _ransac_line(line, lin.coarse_idx, d_e, strength_e, cfg, rng, tol, 2, earliest=True)
+    choice = arrivals.choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, lin.coarse_idx, tol, d_e,
+                             strength_e > 0)
+    arrivals.look_back(choice, line, lin, cfg.min_range_mm, cfg.look_back)  # a weak direct wave before the taken one
+    theta_c, ok_c = choice.theta, choice.ok
     all_el = np.arange(line.n)
     fit = _ArrayFit(lin, line, line.predict, lambda d, w: _ransac_line(line, all_el, d, w, cfg, rng, tol_fine),
                     cfg, rf, t0, noise).run(theta_c, ok_c)
@@ -216,7 +227,9 @@ def _linear_part(lin: _Channels, line: _Line, rf, t0, rng, cfg) -> dict:
           & (r >= cfg.min_range_mm) & (r <= cfg.max_range_mm) & np.all(np.isfinite(theta), axis=1))
     return dict(theta=theta, cov=cov, ok=ok, n_used=n_used, amplitude=np.where(ok_c, amplitude, np.nan), snr_db=snr,
                 noise_sd=sig, dist=np.where(wf > 0, d2, np.nan), amp=np.where(fit["usable"], fit["amp"], np.nan),
-                w=wf, d=d2)
+                w=wf, d=d2, quality=arrivals.quality(choice, no_moveout, rf) * ok,
+                competing=np.where((choice.competing & ok)[:, None], choice.theta_other, np.nan),
+                ambiguous=choice.ambiguous)
 
 
 def _segment_chunk(lin: _Channels, line: _Line, rf, t0, rng, cfg, cvx: _Channels | None, rf2, elements2,
@@ -224,9 +237,10 @@ def _segment_chunk(lin: _Channels, line: _Line, rf, t0, rng, cfg, cvx: _Channels
     """All stages for a chunk of acquisitions; returns a dict of per-acquisition arrays. ``lin_full``: retry the
     linear array's acquisitions without an arrival with the coarse search on every element."""
     out = _linear_part(lin, line, rf, t0, rng, cfg)
-    again = np.flatnonzero(~out["ok"])
+    again = np.flatnonzero(~out["ok"] | out.pop("ambiguous"))  # arrivals: an under-supported earlier arrival too
     if lin_full is not None and again.size:
         p2 = _linear_part(lin_full, line, rf[again], t0[again], rng, full_cfg)
+        p2.pop("ambiguous")
         take = again[p2["ok"]]
         for k in out:
             out[k][take] = p2[k][p2["ok"]]
@@ -237,6 +251,7 @@ def _segment_chunk(lin: _Channels, line: _Line, rf, t0, rng, cfg, cvx: _Channels
     tol_fine = cfg.fine_consensus_samples * lin.c / lin.fs
     # second array: circle-constrained coarse start, then the same fine stages in a joint 3-D fit
     d_c2, strength2, noise2, snr_c2 = cvx.detect(rf2, t0)
+    d_c2, strength2 = cvx.earliest[0], cvx.earliest[1]  # arrivals: each channel's earliest peak, not its strongest
     s_c, okc2, _ = _ransac_circle(line, theta, elements2[cvx.coarse_idx], d_c2, strength2, tol, 16)
     okc2 &= ok
     e2 = _Points(elements2)

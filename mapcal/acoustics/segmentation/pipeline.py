@@ -133,4 +133,6 @@ def _assemble(line: _Line, r: dict) -> SegmentationResult:
         lateral_mm=mask(lateral), axial_mm=mask(axial), elevation_mm=mask(elev), range_mm=mask(rng_),
         amplitude=r["amplitude"], snr_db=r["snr_db"], ok=ok.copy(), is3d=is3d,
         sd_lateral_mm=mask(sd_lat), sd_axial_mm=mask(sd_ax), sd_elevation_mm=mask(sd_el), sd_range_mm=mask(sd_rng),
-        n_elements=np.where(ok, n_el, 0), linear=linear, convex=convex)
+        n_elements=np.where(ok, n_el, 0), linear=linear, convex=convex, quality=r["quality"],
+        competing_lateral_mm=line.centre[0] + r["competing"][:, 0] * ux,
+        competing_range_mm=np.sqrt(np.maximum(r["competing"][:, 1], 0.0)))
