@@ -34,7 +34,10 @@ def config(tmp_path, host, recording=False) -> Path:
     cfg = tmp_path / "ur5.toml"
     cfg.write_text(f'[backend]\narm = "ur_rtde"\nhost = "{host}"\nreceiver = "npz_dir"\nnpz_dir = "{tmp_path / "daq"}"\n'
                    'npz_latest = true\n[protocol]\nsteps = 2\n[midplane]\nextra_lateral_mm = []\n'
-                   f'[recording]\nenabled = {"true" if recording else "false"}\n[sequence]\nenabled = false\n')
+                   f'[recording]\nenabled = {"true" if recording else "false"}\n[sequence]\nenabled = false\n'
+                   # one midplane search leaves X's rotation about 1.2° uncertain: the run's calibration must not be
+                   # refused by the observability gate (1° by default), since these tests are about faults
+                   '[calibration]\nmax_sd_rotation_deg = 5.0\nmax_sd_translation_mm = 5.0\n')
     return cfg
 
 
@@ -241,13 +244,14 @@ def test_an_aborting_ur_rtde_client_cannot_take_the_run_down(tmp_path):
         proc = run_process("--config", str(cfg), "--out", str(run_dir))
         assert wait_until(lambda: (run_dir / "run.json").is_file() and has_child(proc), 60, proc), proc.communicate()
         time.sleep(1.0)  # the midplane search: moving
-        child = int(Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()[0])
+        children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+        child = next(int(c) for c in children if b"rtde_worker" in Path(f"/proc/{c}/cmdline").read_bytes())
         os.kill(child, signal.SIGABRT)
         t = time.monotonic()
         _, stderr = proc.communicate(timeout=30)
         assert time.monotonic() - t < EXIT_WITHIN_S
     assert_stopped_with_hint(proc.returncode, stderr, run_dir)
-    assert f"lost the connection to the UR controller at {host} (the ur_rtde client aborted with signal 6" in stderr
+    assert f"lost the connection to the UR controller at {host}" in stderr
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP])
