@@ -142,18 +142,26 @@ class Worker:
                 return
             time.sleep(HEARTBEAT_S)
 
+    def check_safety(self) -> None:
+        """Stopped if the receive stream reports an emergency or protective stop."""
+        if self.receive.isEmergencyStopped():
+            raise Stopped("stopped", "the robot is emergency-stopped")
+        if self.receive.isProtectiveStopped():
+            raise Stopped("stopped", "the robot is protective-stopped (collision or limit); clear it on the "
+                          "pendant (or the dashboard's 'unlock protective stop')")
+
     def check_state(self) -> None:
         """Stopped if the robot is stopped, its control script has ended, or a connection is lost."""
         r, c = self.receive, self.control
         try:
-            if r.isEmergencyStopped():
-                raise Stopped("stopped", "the robot is emergency-stopped")
-            if r.isProtectiveStopped():
-                raise Stopped("stopped", "the robot is protective-stopped (collision or limit); clear it on the "
-                              "pendant (or the dashboard's 'unlock protective stop')")
+            self.check_safety()
             if not r.isConnected() or (c is not None and not c.isConnected()):
                 raise Stopped("lost", self.lost)
             if c is not None and not c.isProgramRunning():
+                # A stop ends the script too, and the control interface's own stream may show that a package
+                # before the receive stream shows the stop: let the receive stream catch up, then name the cause.
+                self.fresh_state(periods=4, timeout_s=0.5)
+                self.check_safety()
                 raise Stopped("stopped", "the ur_rtde control script is no longer running on the controller "
                               "(program stopped on the pendant or the dashboard?)")
         except RuntimeError as exc:
