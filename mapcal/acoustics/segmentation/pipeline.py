@@ -12,6 +12,7 @@ from mapcal.errors import InputError
 from .channels import _Channels
 from .fits import _segment_chunk
 from .geometry import _Line
+from . import pulse_check
 from .results import ArrayArrivals, SegmentationResult
 from .template import _template
 
@@ -84,7 +85,9 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
         parts.append(_segment_chunk(lin, line, rf[sl], t0[sl], rng, cfg, cvx, None if rf2 is None else rf2[sl], el2,
                                     lin_f, full_cfg))
     r = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    return _assemble(line, r)
+    res = _assemble(line, r)
+    pulse_check.apply(res, rf, t0, fs, c, tmpl, pulse is not None, cfg)  # sets PULSE_MISMATCH (pulse_check.py)
+    return res
 
 
 def _assemble(line: _Line, r: dict) -> SegmentationResult:

@@ -64,6 +64,7 @@ class SegmentationResult:
     quality: np.ndarray | None = None  # (n_acq,) int flags, mapcal.acoustics.arrivals (COMPETING, CLIPPED, ...)
     competing_lateral_mm: np.ndarray | None = None  # the other arrival that fits a point source (coarse), or NaN
     competing_range_mm: np.ndarray | None = None
+    pulse_check: object | None = None  # pulse_check.PulseCheck: does the configured pulse match the data?
 
     @property
     def n_acq(self) -> int:

@@ -1,0 +1,208 @@
+"""Does the configured pulse (the matched-filter template) match the data? (docs/segmentation.md, "Pulse check")
+
+The sub-sample delay is referenced to the template's onset (``Template.ref``). When the recorded pulse differs
+from the template (a ringing PZT recorded, a Gaussian assumed; a wrong ``f0``; a pulse measured on another
+element) the delays carry a bias and the fit itself cannot tell. This check reads the raw channel data around the
+FITTED arrival on the few strongest linear-array elements (time-domain dot products only) and measures:
+
+* ``rho``: normalised correlation between the data and the analytic template at the fitted lag, noise-debiased
+  (1 for a matched pulse; the shape's mismatch lowers it);
+* ``f_ratio``: the data's own centre frequency over the template's, both from the lag-1 autocorrelation
+  (cos 2πf = r1 / r0, the data's r0 debiased by the noise);
+* ``lag_s``: the data's energy centroid minus the template's, at the fitted lag (s; > 0: the data's energy comes
+  later than the template's, e.g. an unmodelled ring, so the onset is read late).
+
+An acquisition whose checked elements carry enough signal (``snr_db`` >= ``_MIN_SNR_DB``) and fails one of the
+limits gets ``arrivals.PULSE_MISMATCH``. The limits are set from the statistics' spread on matched data
+(docs/segmentation.md gives the measured distributions).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import numpy as np
+import scipy.fft as sfft
+
+from mapcal.acoustics import arrivals
+
+from .template import Template
+
+N_ELEMENTS = 8  # strongest linear-array elements checked per acquisition
+# limits (docs/segmentation.md, "Pulse check", gives the distributions they come from): a statistic fails when
+# it is off by more than its tolerance AND by more than Z noise SDs (the SD from the measured SNR)
+Z = 5.0
+RHO_TOL = 0.02  # 1 - rho (shape tolerance: attenuation reshapes the pulse by < 0.005 over 10-60 mm)
+F_RATIO_TOL = 0.08  # |f_data / f_template - 1| (matched data at 20 dB: within 0.045, realistic artefacts 0.065)
+_MIN_SNR_DB = 15.0  # combined matched-filter SNR of the checked elements below which nothing is judged
+_MOST = 0.5  # share of the checked acquisitions that must mismatch for the dataset warning
+
+
+@dataclass
+class PulseCheck:
+    """Per acquisition (n_acq,): ``rho`` normalised correlation, ``f_ratio`` data / template centre frequency,
+    ``centre_hz`` the data's centre frequency (the template's mean frequency times f_ratio), ``lag_s`` energy
+    centroid of the data minus the template's (s), ``snr_db`` combined matched-filter SNR of the checked
+    elements, ``checked`` (enough signal to judge), ``mismatch``. NaN where not checked. ``configured_hz`` the
+    template's mean frequency; ``configured`` says where the template came from (for the warning)."""
+
+    rho: np.ndarray
+    f_ratio: np.ndarray
+    centre_hz: np.ndarray
+    lag_s: np.ndarray
+    snr_db: np.ndarray
+    checked: np.ndarray
+    mismatch: np.ndarray
+    configured_hz: float
+    configured: str
+    rho_min: np.ndarray | None = None  # (n_acq,) the limit applied to rho (it widens with the noise)
+
+    def lines(self, i: int) -> list[str]:
+        """Text for ``mapcal segment --explain``: acquisition i's figures and the limits."""
+        if not np.isfinite(self.snr_db[i]):
+            return ["pulse check: not run (no arrival)"]
+        verdict = ("MISMATCH" if self.mismatch[i] else "matches") if self.checked[i] else \
+            f"not judged (SNR {self.snr_db[i]:.1f} dB < {_MIN_SNR_DB:g} dB)"
+        return [f"pulse check ({self.configured}): {verdict}; correlation {self.rho[i]:.3f} (min {RHO_MIN:g}), "
+                f"centre frequency {self.centre_hz[i] / 1e6:.2f} MHz vs {self.configured_hz / 1e6:.2f} MHz "
+                f"(tol {100 * F_RATIO_TOL:g} %), energy lag {self.lag_s[i] * 1e9:+.1f} ns "
+                f"(tol {LAG_TOL_PERIODS * 1e9 / self.configured_hz:.0f} ns), SNR {self.snr_db[i]:.1f} dB"]
+
+
+@dataclass(frozen=True)
+class _Ref:
+    """Template constants on a window of Lw = L + 2m samples (the template, m samples of margin each side), for
+    J sub-sample shifts δ = j/J: columns of ``F`` (J, Lw, 2) are the shifted template h and its quadrature hq
+    (Hilbert transform)."""
+
+    F: np.ndarray
+    e2: np.ndarray  # (J,) (Σh² + Σhq²) / 2
+    n_all: np.ndarray  # (J,) Σh² + Σhq²: noise bias of |<x, h + i hq>|² per σ²
+    centroid: np.ndarray  # (J,) its energy centroid over the inner window (window samples)
+    m: int
+    L: int
+    f: float  # template lag-1 frequency (cycles / sample)
+
+    @property
+    def J(self) -> int:
+        return int(self.F.shape[0])
+
+
+_J = 16  # sub-sample shifts tabulated
+_CACHE: dict[int, tuple[Template, _Ref]] = {}
+
+
+def _ref(tmpl: Template) -> _Ref:
+    """The template's _Ref, cached by identity (segmentation's templates are cached too)."""
+    hit = _CACHE.get(id(tmpl))
+    if hit is not None and hit[0] is tmpl:
+        return hit[1]
+    if len(_CACHE) > 8:
+        _CACHE.clear()
+    h = tmpl.h
+    L = h.size
+    m = max(L // 2, 4)
+    Lw = L + 2 * m
+    N = int(sfft.next_fast_len(Lw + 2 * L))
+    buf = np.zeros(N)
+    buf[L + m : L + m + L] = h
+    H = sfft.fft(buf)
+    fq = sfft.fftfreq(N)
+    ana = sfft.ifft(np.where(fq > 0, 2.0, np.where(fq == 0, 1.0, 0.0)) * H[None, :]
+                    * np.exp(-2j * np.pi * fq[None, :] * (np.arange(_J) / _J)[:, None]), axis=-1)[:, L : L + Lw]
+    hs, hqs = ana.real, ana.imag  # (J, Lw)
+    pos = np.arange(Lw, dtype=float)
+    F = np.stack([hs, hqs], axis=-1)
+    nrm = np.einsum("jlf,jlf->jf", F, F)
+    inner = hs[:, m : m + L] ** 2
+    f = float(np.arccos(np.clip((h[:-1] @ h[1:]) / (h @ h), -1, 1)) / (2 * np.pi))
+    r = _Ref(F, 0.5 * (nrm[:, 0] + nrm[:, 1]), nrm[:, 0] + nrm[:, 1], inner @ pos[m : m + L] / inner.sum(1), m, L, f)
+    _CACHE[id(tmpl)] = (tmpl, r)
+    return r
+
+
+def check(rf: np.ndarray, t0: np.ndarray, fs: float, c_mm_s: float, tmpl: Template, dist_mm: np.ndarray,
+          element_amplitude: np.ndarray, noise_sd: np.ndarray, ok: np.ndarray, configured: str = "") -> PulseCheck:
+    """The pulse check of acquisitions (A,): ``rf`` (A, n, S) the linear array's raw data, ``t0`` (A,) s,
+    ``dist_mm`` (A, n) fitted one-way paths (NaN unused), ``element_amplitude`` (A, n), ``noise_sd`` (A,) σ per
+    sample (input units), ``ok`` (A,). Pure: reads only the N_ELEMENTS strongest elements' windows."""
+    R = _ref(tmpl)
+    A, n, S = rf.shape
+    K = min(N_ELEMENTS, n)
+    Lw = R.F.shape[1]
+    amp = np.where(np.isfinite(dist_mm) & ok[:, None], np.nan_to_num(element_amplitude, nan=-1.0), -1.0)
+    idx = np.argpartition(-amp, K - 1, axis=1)[:, :K] if K < n else np.broadcast_to(np.arange(n), (A, n))
+    a_k = np.take_along_axis(amp, idx, 1)
+    lag = (np.take_along_axis(dist_mm, idx, 1) / c_mm_s - t0[:, None]) * fs - tmpl.ref  # template-start lag
+    lag = np.where(a_k > 0, lag, 0.0)
+    fl = np.floor(lag)
+    j = np.minimum(np.rint((lag - fl) * R.J).astype(np.int64), R.J)  # the nearest tabulated shift
+    k0 = fl.astype(np.int64) - R.m + (j == R.J)
+    j = j % R.J
+    use = (a_k > 0) & (k0 >= 0) & (k0 + Lw <= S)
+    k0 = np.where(use, k0, 0)
+    X = rf[np.arange(A)[:, None, None], idx[..., None], k0[..., None] + np.arange(Lw)].astype(float)
+    X -= X.mean(axis=-1, keepdims=True)  # DC offset
+    X *= use[..., None]
+    s2 = (noise_sd.astype(float) ** 2)[:, None] * use
+    y = np.einsum("akl,aklf->akf", X, R.F[j])  # projections on h and hq
+    y *= y
+    num = (y[..., 0] + y[..., 1] - s2 * R.n_all[j]).sum(1)
+    xi = X[..., R.m : R.m + R.L]
+    P = xi * xi
+    e_in = P.sum(-1)
+    r1 = np.einsum("akl,akl->a", xi[..., :-1], xi[..., 1:])
+    sig = (e_in - R.L * s2).sum(1)  # signal energy over the template's support
+    e2 = (R.e2[j] * use).sum(1) / np.maximum(use.sum(1), 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho = np.sqrt(np.maximum(num, 0.0) / (e2 * sig))
+        f_ratio = np.arccos(np.clip(r1 / sig, -1.0, 1.0)) / (2 * np.pi * R.f)
+        P -= s2[..., None]
+        lag_smp = ((P @ np.arange(R.m, R.m + R.L, dtype=float)) - R.centroid[j] * P.sum(-1)).sum(1) / P.sum((1, 2))
+        snr = 10 * np.log10(np.maximum(num, 1e-300) / (e2 * s2.sum(1)))
+    run = ok & use.any(1)
+    nan = np.where(run, 1.0, np.nan)
+    judged = run & (snr >= _MIN_SNR_DB)
+    f_tmpl = tmpl.f_bar * fs
+    snr_lin = 10 ** (snr / 10) * use.sum(1)  # summed over the checked elements
+    sd_rho = np.sqrt(2 * R.L * use.sum(1)) / (2 * snr_lin)  # noise SD of rho (2nd order: the 1st cancels)
+    rho_min = 1 - np.maximum(RHO_TOL, Z * sd_rho)
+    mismatch = judged & ~((rho >= rho_min) & (np.abs(f_ratio - 1) <= F_RATIO_TOL))
+    return PulseCheck(rho * nan, f_ratio * nan, f_ratio * f_tmpl * nan, lag_smp / fs * nan, snr * nan, judged,
+                      mismatch, f_tmpl, configured, rho_min * nan)
+
+
+def apply(result, rf, t0, fs, c_mm_s, tmpl, has_pulse: bool, cfg) -> None:
+    """Run :func:`check` on a SegmentationResult's linear array and set PULSE_MISMATCH in ``result.quality``
+    (``has_pulse``: the template is the file's ``pulse``; ``cfg`` the SegmentationConfig)."""
+    if has_pulse:
+        configured = "the NPZ's 'pulse'"
+    else:
+        where = "[segmentation] f0_hz" if cfg.f0_hz is not None else "the NPZ's 'f0'"
+        configured = f"Gaussian, f0 from {where}, fractional_bandwidth {cfg.fractional_bandwidth:g}"
+    lin = result.linear
+    pc = check(rf, t0, fs, c_mm_s, tmpl, lin.distance_mm, lin.element_amplitude, np.asarray(lin.noise_sd), result.ok,
+               configured)
+    result.pulse_check = pc
+    result.quality = np.asarray(result.quality) | np.where(pc.mismatch, arrivals.PULSE_MISMATCH, 0)
+
+
+def dataset_warning(result) -> str | None:
+    """One line when most checked acquisitions mismatch (else None): measured vs configured, and what to fix."""
+    pc = getattr(result, "pulse_check", None)
+    if pc is None or not pc.checked.any():
+        return None
+    n, bad = int(pc.checked.sum()), int(pc.mismatch.sum())
+    if bad <= _MOST * n:
+        return None
+    sel = pc.checked
+    f = float(np.nanmedian(pc.centre_hz[sel]))
+    rho = float(np.nanmedian(pc.rho[sel]))
+    lag = float(np.nanmedian(pc.lag_s[sel]))
+    if "pulse" in pc.configured:
+        fix = "replace the NPZ's 'pulse' with one recorded on this element (arrival instant at index len // 2)"
+    else:
+        fix = ("set [segmentation] f0_hz (or the NPZ's 'f0') to the measured centre frequency" if abs(f / pc.configured_hz - 1) > F_RATIO_TOL
+               else "add the element's recorded 'pulse' to the NPZ (its shape differs from the Gaussian template)")
+    return (f"warning: pulse mismatch in {bad}/{n} acquisitions: the data's centre frequency is {f / 1e6:.2f} MHz, "
+            f"the template's ({pc.configured}) {pc.configured_hz / 1e6:.2f} MHz; correlation {rho:.2f}, energy lag "
+            f"{lag * 1e9:+.0f} ns, so the delays (ranges) may be biased: {fix}")
