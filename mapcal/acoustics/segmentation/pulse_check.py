@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 import numpy as np
 import scipy.fft as sfft
+from numba import njit
 
 from mapcal.acoustics import arrivals
 
@@ -126,49 +127,80 @@ def check(rf: np.ndarray, t0: np.ndarray, fs: float, c_mm_s: float, tmpl: Templa
     ``dist_mm`` (A, n) fitted one-way paths (NaN unused), ``element_amplitude`` (A, n), ``noise_sd`` (A,) σ per
     sample (input units), ``ok`` (A,). Pure: reads only the N_ELEMENTS strongest elements' windows."""
     R = _ref(tmpl)
-    A, n, S = rf.shape
-    K = min(N_ELEMENTS, n)
-    Lw = R.F.shape[1]
-    amp = np.where(np.isfinite(dist_mm) & ok[:, None], np.nan_to_num(element_amplitude, nan=-1.0), -1.0)
-    idx = np.argpartition(-amp, K - 1, axis=1)[:, :K] if K < n else np.broadcast_to(np.arange(n), (A, n))
-    a_k = np.take_along_axis(amp, idx, 1)
-    lag = (np.take_along_axis(dist_mm, idx, 1) / c_mm_s - t0[:, None]) * fs - tmpl.ref  # template-start lag
-    lag = np.where(a_k > 0, lag, 0.0)
-    fl = np.floor(lag)
-    j = np.minimum(np.rint((lag - fl) * R.J).astype(np.int64), R.J)  # the nearest tabulated shift
-    k0 = fl.astype(np.int64) - R.m + (j == R.J)
-    j = j % R.J
-    use = (a_k > 0) & (k0 >= 0) & (k0 + Lw <= S)
-    k0 = np.where(use, k0, 0)
-    X = rf[np.arange(A)[:, None, None], idx[..., None], k0[..., None] + np.arange(Lw)].astype(float)
-    X -= X.mean(axis=-1, keepdims=True)  # DC offset
-    X *= use[..., None]
-    s2 = (noise_sd.astype(float) ** 2)[:, None] * use
-    y = np.einsum("akl,aklf->akf", X, R.F[j])  # projections on h and hq
-    y *= y
-    num = (y[..., 0] + y[..., 1] - s2 * R.n_all[j]).sum(1)
-    xi = X[..., R.m : R.m + R.L]
-    P = xi * xi
-    e_in = P.sum(-1)
-    r1 = np.einsum("akl,akl->a", xi[..., :-1], xi[..., 1:])
-    sig = (e_in - R.L * s2).sum(1)  # signal energy over the template's support
-    e2 = (R.e2[j] * use).sum(1) / np.maximum(use.sum(1), 1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rho = np.sqrt(np.maximum(num, 0.0) / (e2 * sig))
-        f_ratio = np.arccos(np.clip(r1 / sig, -1.0, 1.0)) / (2 * np.pi * R.f)
-        P -= s2[..., None]
-        lag_smp = ((P @ np.arange(R.m, R.m + R.L, dtype=float)) - R.centroid[j] * P.sum(-1)).sum(1) / P.sum((1, 2))
-        snr = 10 * np.log10(np.maximum(num, 1e-300) / (e2 * s2.sum(1)))
-    run = ok & use.any(1)
-    nan = np.where(run, 1.0, np.nan)
-    judged = run & (snr >= _MIN_SNR_DB)
+    out = np.empty((rf.shape[0], 5))
+    _kernel(rf, np.asarray(t0, float), float(fs), float(c_mm_s), float(tmpl.ref), dist_mm, element_amplitude,
+            np.asarray(noise_sd, float), ok, R.F, R.n_all, R.e2, R.centroid, R.m, R.L, R.f, min(N_ELEMENTS, rf.shape[1]),
+            RHO_TOL, Z, out)
+    rho, f_ratio, lag_smp, snr, rho_min = out.T
+    judged = ok & (snr >= _MIN_SNR_DB)
+    mismatch = judged & ((rho < rho_min) | (np.abs(f_ratio - 1) > F_RATIO_TOL))
     f_tmpl = tmpl.f_bar * fs
-    snr_lin = 10 ** (snr / 10) * use.sum(1)  # summed over the checked elements
-    sd_rho = np.sqrt(2 * R.L * use.sum(1)) / (2 * snr_lin)  # noise SD of rho (2nd order: the 1st cancels)
-    rho_min = 1 - np.maximum(RHO_TOL, Z * sd_rho)
-    mismatch = judged & ~((rho >= rho_min) & (np.abs(f_ratio - 1) <= F_RATIO_TOL))
-    return PulseCheck(rho * nan, f_ratio * nan, f_ratio * f_tmpl * nan, lag_smp / fs * nan, snr * nan, judged,
-                      mismatch, f_tmpl, configured, rho_min * nan)
+    return PulseCheck(rho, f_ratio, f_ratio * f_tmpl, lag_smp / fs, snr, judged, mismatch, f_tmpl, configured, rho_min)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _kernel(rf, t0, fs, c, ref, dist, amp, noise_sd, ok, F, n_all, e2, cen, m, L, f_t, K, rho_tol, z, out):
+    """Per acquisition a, into out[a] = (rho, f_ratio, lag (samples), SNR (dB), rho limit); NaN where no arrival
+    or no usable element. The K strongest elements with a fitted path; each one's window of Lw samples from
+    the fitted template-start lag − m, DC removed, against the template shifted by the nearest of J fractions."""
+    A, n, S = rf.shape
+    J, Lw = F.shape[0], F.shape[1]
+    taken = np.zeros(n, np.bool_)
+    x = np.empty(Lw)
+    for a in range(A):
+        out[a, :] = np.nan
+        if not ok[a]:
+            continue
+        taken[:] = False
+        s2 = noise_sd[a] ** 2
+        num = sig = r1 = e2s = p_sum = p_pos = 0.0
+        used = 0
+        for _ in range(K):
+            best, kb = 0.0, -1
+            for i in range(n):
+                v = amp[a, i]
+                if not taken[i] and np.isfinite(dist[a, i]) and v > best:
+                    best, kb = v, i
+            if kb < 0:
+                break
+            taken[kb] = True
+            lag = (dist[a, kb] / c - t0[a]) * fs - ref  # template-start lag (samples)
+            fl = np.floor(lag)
+            j = int(np.rint((lag - fl) * J))
+            k0 = int(fl) - m + (1 if j == J else 0)
+            j = j % J
+            if k0 < 0 or k0 + Lw > S:
+                continue
+            mean = 0.0
+            for t in range(Lw):
+                x[t] = rf[a, kb, k0 + t]
+                mean += x[t]
+            mean /= Lw
+            yr = yq = 0.0
+            for t in range(Lw):
+                x[t] -= mean
+                yr += x[t] * F[j, t, 0]
+                yq += x[t] * F[j, t, 1]
+            num += yr * yr + yq * yq - s2 * n_all[j]
+            e_in = 0.0
+            for t in range(m, m + L):
+                e_in += x[t] * x[t]
+                p_sum += x[t] * x[t] - s2
+                p_pos += (x[t] * x[t] - s2) * (t - cen[j])
+                if t + 1 < m + L:
+                    r1 += x[t] * x[t + 1]
+            sig += e_in - L * s2
+            e2s += e2[j]
+            used += 1
+        if used == 0:
+            continue
+        e2m = e2s / used
+        out[a, 0] = np.sqrt(max(num, 0.0) / (e2m * sig))
+        out[a, 1] = np.arccos(min(max(r1 / sig, -1.0), 1.0)) / (2 * np.pi * f_t)
+        out[a, 2] = p_pos / p_sum
+        snr_lin = max(num, 1e-300) / (e2m * s2)  # summed over the used elements (power, matched filter)
+        out[a, 3] = 10 * np.log10(snr_lin / used)
+        out[a, 4] = 1 - max(rho_tol, z * np.sqrt(2.0 * L * used) / (2 * snr_lin))
 
 
 def apply(result, rf, t0, fs, c_mm_s, tmpl, has_pulse: bool, cfg) -> None:
