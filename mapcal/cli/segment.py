@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 
 from mapcal.acoustics.channel_data import ChannelData
-from mapcal.acoustics.segmentation import load_settings, result_to_csv, segment
+from mapcal.acoustics.segmentation import load_settings, pulse_check, result_to_csv, segment
 from mapcal.fileio import atomic_write_text, output_file
 
 
@@ -24,6 +24,9 @@ def segment_command(args) -> int:
         print(f"segment: acquisition {args.explain} explained -> {png}", file=sys.stderr)
         return 0
     result = segment(data, settings)
+    warning = pulse_check.dataset_warning(result)
+    if warning:
+        print(f"segment: {warning}", file=sys.stderr)
     text = result_to_csv(result)
     if getattr(args, "out", None):
         atomic_write_text(args.out, text)

@@ -72,12 +72,14 @@ def explain(data, index: int, settings, path) -> str:
                         f"flags: {arrivals.flag_text(res.quality[0]) or 'none'}")
     else:
         lines.insert(0, "no arrival (no hypothesis passed the fine stages and the acceptance rules)")
+    if res.pulse_check is not None:
+        lines += res.pulse_check.lines(0)
     ax.set_xlabel("linear-array element")
     ax.set_ylabel("one-way path c·t (mm)")
     ax.set_title(f"acquisition {index}: envelope (dB)", fontsize=10)
     ax.legend(loc="lower right", fontsize=8)
     fig.text(0.01, 0.005, "\n".join(lines), fontsize=8, va="bottom")
-    fig.subplots_adjust(bottom=0.17)
+    fig.subplots_adjust(bottom=max(0.17, 0.05 + 0.018 * len(lines)))
     from mapcal.fileio import atomic_write_bytes  # noqa: PLC0415
     import io  # noqa: PLC0415
 

@@ -60,13 +60,15 @@ class PulseCheck:
     def lines(self, i: int) -> list[str]:
         """Text for ``mapcal segment --explain``: acquisition i's figures and the limits."""
         if not np.isfinite(self.snr_db[i]):
-            return ["pulse check: not run (no arrival)"]
-        verdict = ("MISMATCH" if self.mismatch[i] else "matches") if self.checked[i] else \
-            f"not judged (SNR {self.snr_db[i]:.1f} dB < {_MIN_SNR_DB:g} dB)"
-        return [f"pulse check ({self.configured}): {verdict}; correlation {self.rho[i]:.3f} (min {RHO_MIN:g}), "
-                f"centre frequency {self.centre_hz[i] / 1e6:.2f} MHz vs {self.configured_hz / 1e6:.2f} MHz "
-                f"(tol {100 * F_RATIO_TOL:g} %), energy lag {self.lag_s[i] * 1e9:+.1f} ns "
-                f"(tol {LAG_TOL_PERIODS * 1e9 / self.configured_hz:.0f} ns), SNR {self.snr_db[i]:.1f} dB"]
+            return ["pulse check: not run (no arrival, or no element's window inside the record)"]
+        verdict = ("MISMATCH (quality flag pulse_mismatch)" if self.mismatch[i] else "matches") if self.checked[i] \
+            else f"not judged (SNR {self.snr_db[i]:.1f} dB < {_MIN_SNR_DB:g} dB)"
+        return [f"pulse check against {self.configured}: {verdict}",
+                f"  correlation {self.rho[i]:.3f} (limit {self.rho_min[i]:.3f}); centre frequency "
+                f"{self.centre_hz[i] / 1e6:.2f} MHz vs the template's {self.configured_hz / 1e6:.2f} MHz "
+                f"(ratio {self.f_ratio[i]:.3f}, limit 1 ± {F_RATIO_TOL:g})",
+                f"  energy lag {self.lag_s[i] * 1e9:+.1f} ns (data after template), SNR {self.snr_db[i]:.1f} dB "
+                f"on the {N_ELEMENTS} strongest elements"]
 
 
 @dataclass(frozen=True)
@@ -210,7 +212,8 @@ def apply(result, rf, t0, fs, c_mm_s, tmpl, has_pulse: bool, cfg) -> None:
         configured = "the NPZ's 'pulse'"
     else:
         where = "[segmentation] f0_hz" if cfg.f0_hz is not None else "the NPZ's 'f0'"
-        configured = f"Gaussian, f0 from {where}, fractional_bandwidth {cfg.fractional_bandwidth:g}"
+        configured = f"a Gaussian at {tmpl.f_bar * fs / 1e6:.2f} MHz (f0 from {where}, fractional_bandwidth " \
+                     f"{cfg.fractional_bandwidth:g})"
     lin = result.linear
     pc = check(rf, t0, fs, c_mm_s, tmpl, lin.distance_mm, lin.element_amplitude, np.asarray(lin.noise_sd), result.ok,
                configured)
@@ -219,7 +222,7 @@ def apply(result, rf, t0, fs, c_mm_s, tmpl, has_pulse: bool, cfg) -> None:
 
 
 def dataset_warning(result) -> str | None:
-    """One line when most checked acquisitions mismatch (else None): measured vs configured, and what to fix."""
+    """One line when most judged acquisitions mismatch (else None): measured vs configured, and what to fix."""
     pc = getattr(result, "pulse_check", None)
     if pc is None or not pc.checked.any():
         return None
@@ -227,14 +230,18 @@ def dataset_warning(result) -> str | None:
     if bad <= _MOST * n:
         return None
     sel = pc.checked
-    f = float(np.nanmedian(pc.centre_hz[sel]))
-    rho = float(np.nanmedian(pc.rho[sel]))
-    lag = float(np.nanmedian(pc.lag_s[sel]))
-    if "pulse" in pc.configured:
-        fix = "replace the NPZ's 'pulse' with one recorded on this element (arrival instant at index len // 2)"
+    f = float(np.median(pc.centre_hz[sel]))
+    rho = float(np.median(pc.rho[sel]))
+    off = abs(f / pc.configured_hz - 1) > F_RATIO_TOL
+    if "'pulse'" in pc.configured:
+        fix = ("replace the NPZ's 'pulse' by the pulse recorded on this element (arrival instant at index len // 2)"
+               f"{f', or remove it and set [segmentation] f0_hz = {f / 1e6:.2f}e6' if off else ''}")
+    elif "f0_hz" in pc.configured:
+        fix = (f"set [segmentation] f0_hz = {f / 1e6:.2f}e6" if off else
+               "add the element's recorded 'pulse' to the NPZ (its shape is not the Gaussian template's)")
     else:
-        fix = ("set [segmentation] f0_hz (or the NPZ's 'f0') to the measured centre frequency" if abs(f / pc.configured_hz - 1) > F_RATIO_TOL
-               else "add the element's recorded 'pulse' to the NPZ (its shape differs from the Gaussian template)")
-    return (f"warning: pulse mismatch in {bad}/{n} acquisitions: the data's centre frequency is {f / 1e6:.2f} MHz, "
-            f"the template's ({pc.configured}) {pc.configured_hz / 1e6:.2f} MHz; correlation {rho:.2f}, energy lag "
-            f"{lag * 1e9:+.0f} ns, so the delays (ranges) may be biased: {fix}")
+        fix = (f"correct the NPZ's 'f0' (or set [segmentation] f0_hz = {f / 1e6:.2f}e6)" if off else
+               "add the element's recorded 'pulse' to the NPZ (its shape is not the Gaussian template's)")
+    return (f"warning: the data do not match the configured pulse in {bad}/{n} acquisitions (quality "
+            f"pulse_mismatch; the arrival times may be biased): template {pc.configured}, data centre frequency "
+            f"{f / 1e6:.2f} MHz, correlation {rho:.3f} (matched data: >= {1 - RHO_TOL:g}); {fix}")
