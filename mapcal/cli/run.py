@@ -186,10 +186,16 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
     run.write_json("timing.json", phases)
     run.mark_complete("complete")  # only after the last file of the run
     default = summary["results"][summary["default"]]
-    n_ok = int(sum(a.ok for a in run.acquisitions(rf=False)))
+    acqs = run.acquisitions(rf=False)
+    n_ok = int(sum(a.ok for a in acqs))
     print(f"{n_ok}/{len(plan.tcp_pose)} acquisitions found the element; acquisition {t_acq:.1f} s, "
           f"total {time.perf_counter() - t0:.1f} s; estimated real-arm motion time "
           f"{plan.duration_optimised_s / 60:.1f} min (grid order {plan.duration_naive_s / 60:.1f} min)")
+    from mapcal.acoustics.segmentation.pulse_check import run_warning  # noqa: PLC0415
+
+    warning = run_warning([a.quality for a in acqs], [a.ok for a in acqs])
+    if warning:
+        print(warning, file=sys.stderr)
     print(f"calibration ({default.method}): residual RMS {default.residual_rms_mm:.3f} mm -> {run.path / 'calibration.json'}")
     if recorder.path is not None:
         print(f"recording {recorder.path} ({recorder.path.stat().st_size / 1e6:.1f} MB), report {run.path / 'report.html'}")

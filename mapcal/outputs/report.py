@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from mapcal.calibration.handeye import METHODS as HANDEYE_METHODS
 from mapcal.fileio import atomic_write_text
+from mapcal.acoustics.segmentation import pulse_check
 
 LABELS = {"ml": "joint ML (mapcal default)", "paper": "AX=XB, the paper's pipeline", "bxp": "BXp, largest image spread",
           "base-aligned": "base-aligned closed form"}
@@ -251,6 +252,10 @@ def write_report(run, config, obs, summary: dict, *, rig_frames=None) -> None:
     the pose set, the midplane searches, and the rig's own pictures, ``rig_frames(run, config) -> [(camera,
     png)]`` (the simulated rig renders itself; skipped with a note if offscreen rendering is not available)."""
     figures, notes = [], []
+    acqs = run.acquisitions(rf=False)
+    warning = pulse_check.run_warning([a.quality for a in acqs], [a.ok for a in acqs])
+    if warning:
+        notes.append(warning)
     residuals = run.path / "residuals.png"
     if residuals.is_file():
         figures.append(("Residuals of the default method, per acquisition", residuals.read_bytes()))

@@ -43,7 +43,7 @@ _SCALAR_INT = ("index", "group", "point")
 _SCALAR_FLOAT = ("range_mm", "amplitude", "snr_db", "time_s")
 _VECTORS = {"tcp_pose": 6, "q": 6, "image_mm": 3}
 _REQUIRED_KEYS = (*_SCALAR_INT, *_VECTORS, *_SCALAR_FLOAT, "ok")
-_FILE_KEYS = (*_REQUIRED_KEYS, "rf", "rf2", "thumbnail")  # what an acquisition file may hold; nothing else is read
+_FILE_KEYS = (*_REQUIRED_KEYS, "rf", "rf2", "thumbnail", "quality")  # what an acquisition file may hold; nothing else is read
 
 
 LOCK_NAME = ".lock"
@@ -154,6 +154,8 @@ class Acquisition:
     rf, rf2:   optional raw channel data of the first / second array, (n_elements, n_samples), int16 or float
     thumbnail: optional (n_rows, n_elements) uint8 image of the first array's channel data (element x range,
                mapcal.outputs.sequence.thumbnail), the frame image of the run's PLUS sequence file
+    quality:   segmentation's quality flags (bits of mapcal.acoustics.arrivals, e.g. PULSE_MISMATCH); 0 in files
+               recorded before it was stored
     """
 
     index: int
@@ -170,6 +172,7 @@ class Acquisition:
     rf: np.ndarray | None = None
     rf2: np.ndarray | None = None
     thumbnail: np.ndarray | None = None
+    quality: int = 0
 
     def __post_init__(self):
         def put(name, value):
@@ -189,6 +192,10 @@ class Acquisition:
         if np.asarray(self.ok).ndim != 0:
             raise InputError(f"Acquisition.ok must be a bool, got {self.ok!r}")
         put("ok", bool(self.ok))
+        if isinstance(self.quality, (bool, np.bool_)) or np.asarray(self.quality).ndim != 0 \
+                or int(self.quality) != self.quality or self.quality < 0:
+            raise InputError(f"Acquisition.quality must be a non-negative integer, got {self.quality!r}")
+        put("quality", int(self.quality))
         for name in ("rf", "rf2"):
             value = getattr(self, name)
             if value is None:
@@ -243,6 +250,7 @@ class Acquisition:
         out = {name: np.asarray(getattr(self, name), dtype=np.int64) for name in _SCALAR_INT}
         out.update({name: np.asarray(getattr(self, name), dtype=float) for name in (*_VECTORS, *_SCALAR_FLOAT)})
         out["ok"] = np.asarray(self.ok, dtype=bool)
+        out["quality"] = np.asarray(self.quality, dtype=np.int64)
         out.update({name: getattr(self, name) for name in ("rf", "rf2", "thumbnail") if getattr(self, name) is not None})
         return out
 
@@ -264,6 +272,8 @@ class Acquisition:
                 kw[k] = data[k]
             for k in ("rf", "rf2", "thumbnail"):
                 kw[k] = data.get(k)
+            if "quality" in data:
+                kw["quality"] = np.asarray(data["quality"]).item()
             return cls(**kw)
         except (ValueError, TypeError) as exc:
             raise InputError(f"{source} is not a valid mapcal acquisition: {exc}") from None

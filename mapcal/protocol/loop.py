@@ -174,7 +174,7 @@ def acquire_all(rig: Rig, config: Config, run: RunDirectory, plan: Plan, *, prog
         acq = Acquisition(
             index=i, group=int(plan.group[i]), point=int(plan.point[i]), tcp_pose=tcp, q=q, image_mm=image,
             range_mm=float(seg.range_mm[0]), amplitude=float(seg.amplitude[0]), snr_db=float(seg.snr_db[0]),
-            ok=bool(seg.ok[0]), time_s=float(getattr(rig.arm, "sim_time_s", time.time())),
+            ok=bool(seg.ok[0]), time_s=float(getattr(rig.arm, "sim_time_s", time.time())), quality=int(seg.quality[0]),
             rf=data.rf[0] if config.backend.save_raw else None,
             rf2=data.rf2[0] if config.backend.save_raw and data.rf2 is not None else None,
             thumbnail=thumbnail(data.rf[0], config.sequence.decimation, config.sequence.range_db)

@@ -245,3 +245,16 @@ def dataset_warning(result) -> str | None:
     return (f"warning: the data do not match the configured pulse in {bad}/{n} acquisitions (quality "
             f"pulse_mismatch; the arrival times may be biased): template {pc.configured}, data centre frequency "
             f"{f / 1e6:.2f} MHz, correlation {rho:.3f} (matched data: >= {1 - RHO_TOL:g}); {fix}")
+
+
+def run_warning(qualities, ok) -> str | None:
+    """A run's line (``mapcal run``/``rehearse`` summary and report) when most acquisitions with an arrival carry
+    PULSE_MISMATCH (``qualities``, ``ok`` per recorded acquisition), else None."""
+    q = np.asarray(qualities, np.int64)[np.asarray(ok, bool)]
+    bad = int(np.count_nonzero(q & arrivals.PULSE_MISMATCH))
+    if q.size == 0 or bad <= _MOST * q.size:
+        return None
+    return (f"warning: {bad}/{q.size} acquisitions failed the pulse check (quality pulse_mismatch): the channel data "
+            "do not match the configured pulse (the receiver's NPZ 'pulse', else its 'f0' or [segmentation] f0_hz), "
+            "so the ranges may be biased; `mapcal segment --explain ACQ` on the channel data names the measured "
+            "centre frequency (docs/segmentation.md, \"Pulse check\")")
