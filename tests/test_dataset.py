@@ -188,7 +188,7 @@ def test_acquisition_files_are_plain_npz(tmp_path):
     rd.record(make_acquisition(0))
     with np.load(rd.path / "acquisitions" / "000000.npz", allow_pickle=False) as z:
         assert set(z.files) == {"index", "group", "point", "tcp_pose", "q", "image_mm", "range_mm", "amplitude",
-                                "snr_db", "ok", "time_s", "rf", "rf2"}
+                                "snr_db", "ok", "time_s", "rf", "rf2", "quality"}
         assert z["rf"].dtype == np.int16 and z["ok"].dtype == bool and z["index"].shape == ()
 
 

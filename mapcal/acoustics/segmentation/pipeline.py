@@ -86,7 +86,7 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
                                     lin_f, full_cfg))
     r = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     res = _assemble(line, r)
-    pulse_check.apply(res, rf, t0, fs, c, tmpl, pulse is not None, cfg)  # sets PULSE_MISMATCH (pulse_check.py)
+    pulse_check.apply(res, rf, t0, fs, c, tmpl, pulse is not None, f0, cfg)  # sets PULSE_MISMATCH (pulse_check.py)
     return res
 
 

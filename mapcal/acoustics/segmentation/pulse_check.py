@@ -205,14 +205,15 @@ def _kernel(rf, t0, fs, c, ref, dist, amp, noise_sd, ok, F, n_all, e2, cen, m, L
         out[a, 4] = 1 - max(rho_tol, z * np.sqrt(2.0 * L * used) / (2 * snr_lin))
 
 
-def apply(result, rf, t0, fs, c_mm_s, tmpl, has_pulse: bool, cfg) -> None:
+def apply(result, rf, t0, fs, c_mm_s, tmpl, has_pulse: bool, f0_hz, cfg) -> None:
     """Run :func:`check` on a SegmentationResult's linear array and set PULSE_MISMATCH in ``result.quality``
-    (``has_pulse``: the template is the file's ``pulse``; ``cfg`` the SegmentationConfig)."""
+    (``has_pulse``: the template is the file's ``pulse``, else a Gaussian at ``f0_hz``; ``cfg`` the
+    SegmentationConfig)."""
     if has_pulse:
         configured = "the NPZ's 'pulse'"
     else:
         where = "[segmentation] f0_hz" if cfg.f0_hz is not None else "the NPZ's 'f0'"
-        configured = f"a Gaussian at {tmpl.f_bar * fs / 1e6:.2f} MHz (f0 from {where}, fractional_bandwidth " \
+        configured = f"a Gaussian at {float(f0_hz) / 1e6:.2f} MHz ({where}, fractional_bandwidth " \
                      f"{cfg.fractional_bandwidth:g})"
     lin = result.linear
     pc = check(rf, t0, fs, c_mm_s, tmpl, lin.distance_mm, lin.element_amplitude, np.asarray(lin.noise_sd), result.ok,
@@ -244,7 +245,7 @@ def dataset_warning(result) -> str | None:
                "add the element's recorded 'pulse' to the NPZ (its shape is not the Gaussian template's)")
     return (f"warning: the data do not match the configured pulse in {bad}/{n} acquisitions (quality "
             f"pulse_mismatch; the arrival times may be biased): template {pc.configured}, data centre frequency "
-            f"{f / 1e6:.2f} MHz, correlation {rho:.3f} (matched data: >= {1 - RHO_TOL:g}); {fix}")
+            f"{f / 1e6:.2f} MHz against the template's {pc.configured_hz / 1e6:.2f} MHz, correlation {rho:.3f} (matched data: >= {1 - RHO_TOL:g}); {fix}")
 
 
 def run_warning(qualities, ok) -> str | None:
