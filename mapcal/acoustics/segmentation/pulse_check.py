@@ -84,6 +84,7 @@ class _Ref:
     m: int
     L: int
     f: float  # template lag-1 frequency (cycles / sample)
+    tab: np.ndarray  # (3, J): n_all, e2, centroid (the kernel's table)
 
     @property
     def J(self) -> int:
@@ -118,7 +119,8 @@ def _ref(tmpl: Template) -> _Ref:
     nrm = np.einsum("jlf,jlf->jf", F, F)
     inner = hs[:, m : m + L] ** 2
     f = float(np.arccos(np.clip((h[:-1] @ h[1:]) / (h @ h), -1, 1)) / (2 * np.pi))
-    r = _Ref(F, 0.5 * (nrm[:, 0] + nrm[:, 1]), nrm[:, 0] + nrm[:, 1], inner @ pos[m : m + L] / inner.sum(1), m, L, f)
+    e2, n_all, cen = 0.5 * (nrm[:, 0] + nrm[:, 1]), nrm[:, 0] + nrm[:, 1], inner @ pos[m : m + L] / inner.sum(1)
+    r = _Ref(np.ascontiguousarray(F), e2, n_all, cen, m, L, f, np.stack([n_all, e2, cen]))
     _CACHE[id(tmpl)] = (tmpl, r)
     return r
 
@@ -130,9 +132,9 @@ def check(rf: np.ndarray, t0: np.ndarray, fs: float, c_mm_s: float, tmpl: Templa
     sample (input units), ``ok`` (A,). Pure: reads only the N_ELEMENTS strongest elements' windows."""
     R = _ref(tmpl)
     out = np.empty((rf.shape[0], 5))
-    _kernel(rf, np.asarray(t0, float), float(fs), float(c_mm_s), float(tmpl.ref), dist_mm, element_amplitude,
-            np.asarray(noise_sd, float), ok, R.F, R.n_all, R.e2, R.centroid, R.m, R.L, R.f, min(N_ELEMENTS, rf.shape[1]),
-            RHO_TOL, Z, out)
+    par = np.array([fs, c_mm_s, tmpl.ref, R.f, RHO_TOL, Z, R.m, R.L, min(N_ELEMENTS, rf.shape[1])], float)
+    _kernel(rf, np.asarray(t0, float), dist_mm, element_amplitude, np.asarray(noise_sd, float), ok, R.F, R.tab, par,
+            out)  # few arguments: numba's dispatch costs ~1 us per argument
     rho, f_ratio, lag_smp, snr, rho_min = out.T
     judged = ok & (snr >= _MIN_SNR_DB)
     mismatch = judged & ((rho < rho_min) | (np.abs(f_ratio - 1) > F_RATIO_TOL))
@@ -141,10 +143,14 @@ def check(rf: np.ndarray, t0: np.ndarray, fs: float, c_mm_s: float, tmpl: Templa
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _kernel(rf, t0, fs, c, ref, dist, amp, noise_sd, ok, F, n_all, e2, cen, m, L, f_t, K, rho_tol, z, out):
+def _kernel(rf, t0, dist, amp, noise_sd, ok, F, tab, par, out):
     """Per acquisition a, into out[a] = (rho, f_ratio, lag (samples), SNR (dB), rho limit); NaN where no arrival
     or no usable element. The K strongest elements with a fitted path; each one's window of Lw samples from
-    the fitted template-start lag − m, DC removed, against the template shifted by the nearest of J fractions."""
+    the fitted template-start lag − m, DC removed, against the template shifted by the nearest of J fractions.
+    tab (3, J): _Ref.n_all, e2, centroid; par: fs, c, ref, f, RHO_TOL, Z, m, L, K."""
+    fs, c, ref, f_t, rho_tol, z = par[0], par[1], par[2], par[3], par[4], par[5]
+    m, L, K = int(par[6]), int(par[7]), int(par[8])
+    n_all, e2, cen = tab[0], tab[1], tab[2]
     A, n, S = rf.shape
     J, Lw = F.shape[0], F.shape[1]
     taken = np.zeros(n, np.bool_)
