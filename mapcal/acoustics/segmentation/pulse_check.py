@@ -10,16 +10,17 @@ FITTED arrival on the few strongest linear-array elements (time-domain dot produ
 * ``f_ratio``: the data's own centre frequency over the template's, both from the lag-1 autocorrelation
   (cos 2πf = r1 / r0, the data's r0 debiased by the noise);
 * ``lag_s``: the data's energy centroid minus the template's, at the fitted lag (s; > 0: the data's energy comes
-  later than the template's, e.g. an unmodelled ring, so the onset is read late).
+  later). Reported only: the data alone do not show where their onset is, so this is not the onset bias.
 
 An acquisition whose checked elements carry enough signal (``snr_db`` >= ``_MIN_SNR_DB``) and fails one of the
 limits gets ``arrivals.PULSE_MISMATCH``. The limits are set from the statistics' spread on matched data
-(docs/segmentation.md gives the measured distributions).
+(docs/segmentation.md gives the measured distributions). Shapes: A acquisitions, n elements, S samples.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import numpy as np
 import scipy.fft as sfft
 from numba import njit
@@ -33,8 +34,8 @@ N_ELEMENTS = 8  # strongest linear-array elements checked per acquisition
 # it is off by more than its tolerance AND by more than Z noise SDs (the SD from the measured SNR)
 Z = 5.0
 RHO_TOL = 0.02  # 1 - rho (shape tolerance: attenuation reshapes the pulse by < 0.005 over 10-60 mm)
-F_RATIO_TOL = 0.08  # |f_data / f_template - 1| (matched data at 20 dB: within 0.045, realistic artefacts 0.065)
-_MIN_SNR_DB = 15.0  # combined matched-filter SNR of the checked elements below which nothing is judged
+F_RATIO_TOL = 0.08  # |f_data / f_template - 1| (matched data at 20 dB: within 0.045, with image sources 0.068)
+_MIN_SNR_DB = 15.0  # mean matched-filter power SNR of the checked elements below which nothing is judged
 _MOST = 0.5  # share of the checked acquisitions that must mismatch for the dataset warning
 
 
@@ -55,7 +56,8 @@ class PulseCheck:
     mismatch: np.ndarray
     configured_hz: float
     configured: str
-    rho_min: np.ndarray | None = None  # (n_acq,) the limit applied to rho (it widens with the noise)
+    rho_min: np.ndarray | None = None  # (n_acq,) the limits applied to rho and |f_ratio - 1| (they widen with the noise)
+    f_tol: np.ndarray | None = None
 
     def lines(self, i: int) -> list[str]:
         """Text for ``mapcal segment --explain``: acquisition i's figures and the limits."""
@@ -66,7 +68,7 @@ class PulseCheck:
         return [f"pulse check against {self.configured}: {verdict}",
                 f"  correlation {self.rho[i]:.3f} (limit {self.rho_min[i]:.3f}); centre frequency "
                 f"{self.centre_hz[i] / 1e6:.2f} MHz vs the template's {self.configured_hz / 1e6:.2f} MHz "
-                f"(ratio {self.f_ratio[i]:.3f}, limit 1 ± {F_RATIO_TOL:g})",
+                f"(ratio {self.f_ratio[i]:.3f}, limit 1 ± {self.f_tol[i]:.3f})",
                 f"  energy lag {self.lag_s[i] * 1e9:+.1f} ns (data after template), SNR {self.snr_db[i]:.1f} dB "
                 f"on the {N_ELEMENTS} strongest elements"]
 
@@ -131,24 +133,26 @@ def check(rf: np.ndarray, t0: np.ndarray, fs: float, c_mm_s: float, tmpl: Templa
     ``dist_mm`` (A, n) fitted one-way paths (NaN unused), ``element_amplitude`` (A, n), ``noise_sd`` (A,) σ per
     sample (input units), ``ok`` (A,). Pure: reads only the N_ELEMENTS strongest elements' windows."""
     R = _ref(tmpl)
-    out = np.empty((rf.shape[0], 5))
-    par = np.array([fs, c_mm_s, tmpl.ref, R.f, RHO_TOL, Z, R.m, R.L, min(N_ELEMENTS, rf.shape[1])], float)
+    out = np.empty((rf.shape[0], 6))
+    par = np.array([fs, c_mm_s, tmpl.ref, R.f, RHO_TOL, Z, R.m, R.L, min(N_ELEMENTS, rf.shape[1]), F_RATIO_TOL], float)
     _kernel(rf, np.asarray(t0, float), dist_mm, element_amplitude, np.asarray(noise_sd, float), ok, R.F, R.tab, par,
             out)  # few arguments: numba's dispatch costs ~1 us per argument
-    rho, f_ratio, lag_smp, snr, rho_min = out.T
+    rho, f_ratio, lag_smp, snr, rho_min, f_tol = out.T
     judged = ok & (snr >= _MIN_SNR_DB)
-    mismatch = judged & ((rho < rho_min) | (np.abs(f_ratio - 1) > F_RATIO_TOL))
+    mismatch = judged & ((rho < rho_min) | (np.abs(f_ratio - 1) > f_tol))
     f_tmpl = tmpl.f_bar * fs
-    return PulseCheck(rho, f_ratio, f_ratio * f_tmpl, lag_smp / fs, snr, judged, mismatch, f_tmpl, configured, rho_min)
+    return PulseCheck(rho, f_ratio, f_ratio * f_tmpl, lag_smp / fs, snr, judged, mismatch, f_tmpl, configured, rho_min,
+                      f_tol)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _kernel(rf, t0, dist, amp, noise_sd, ok, F, tab, par, out):
-    """Per acquisition a, into out[a] = (rho, f_ratio, lag (samples), SNR (dB), rho limit); NaN where no arrival
+    """Per acquisition a, into out[a] = (rho, f_ratio, lag (samples), SNR (dB), rho limit, f_ratio tolerance); NaN
+    where no arrival
     or no usable element. The K strongest elements with a fitted path; each one's window of Lw samples from
     the fitted template-start lag − m, DC removed, against the template shifted by the nearest of J fractions.
-    tab (3, J): _Ref.n_all, e2, centroid; par: fs, c, ref, f, RHO_TOL, Z, m, L, K."""
-    fs, c, ref, f_t, rho_tol, z = par[0], par[1], par[2], par[3], par[4], par[5]
+    tab (3, J): _Ref.n_all, e2, centroid; par: fs, c, ref, f, RHO_TOL, Z, m, L, K, F_RATIO_TOL."""
+    fs, c, ref, f_t, rho_tol, z, f_tol = par[0], par[1], par[2], par[3], par[4], par[5], par[9]
     m, L, K = int(par[6]), int(par[7]), int(par[8])
     n_all, e2, cen = tab[0], tab[1], tab[2]
     A, n, S = rf.shape
@@ -208,7 +212,11 @@ def _kernel(rf, t0, dist, amp, noise_sd, ok, F, tab, par, out):
         out[a, 2] = p_pos / p_sum
         snr_lin = max(num, 1e-300) / (e2m * s2)  # summed over the used elements (power, matched filter)
         out[a, 3] = 10 * np.log10(snr_lin / used)
-        out[a, 4] = 1 - max(rho_tol, z * np.sqrt(2.0 * L * used) / (2 * snr_lin))
+        # noise SDs (second order: the first-order terms of numerator and denominator cancel, so the spread falls
+        # as 1/SNR; measured on matched data from 10 to 30 dB, docs/segmentation.md)
+        sd = np.sqrt(2.0 * L * used) / snr_lin
+        out[a, 4] = 1 - max(rho_tol, z * sd / 2)
+        out[a, 5] = max(f_tol, z * sd / (2 * np.pi * f_t * max(np.sin(2 * np.pi * f_t), 0.1)))
 
 
 def apply(result, rf, t0, fs, c_mm_s, tmpl, has_pulse: bool, f0_hz, cfg) -> None:
