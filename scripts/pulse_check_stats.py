@@ -2,6 +2,7 @@
 
     PYTHONPATH=. python3 scripts/pulse_check_stats.py            # distributions (docs/segmentation.md, "Pulse check")
     PYTHONPATH=. python3 scripts/pulse_check_stats.py --cost     # CPU per acquisition, one at a time and in a batch
+    PYTHONPATH=. python3 scripts/pulse_check_stats.py --false-alarms   # matched data, 400 acquisitions per row
 
 Run with one BLAS thread (OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1) for the cost figures.
 """
@@ -78,6 +79,23 @@ def stats(n: int) -> None:
             print(f"   range err {q(o[:, 4])} um")
 
 
+def false_alarms() -> None:
+    for snr in (20.0, 30.0, 12.0):
+        for name, ac in (("no artefacts", CLEAN), ("configs/sim.toml artefacts", SIM["acoustics"])):
+            flagged = judged = found = 0
+            worst = 0.0
+            for i, p in enumerate(FOV):
+                r = segment(data(snr, p, ac, 40, 100 + i))
+                pc = r.pulse_check
+                flagged += int(pc.mismatch.sum())
+                judged += int(pc.checked.sum())
+                found += int(r.ok.sum())
+                worst = max(worst, float(np.nanmax((1 - pc.rho) / (1 - pc.rho_min))),
+                            float(np.nanmax(np.abs(pc.f_ratio - 1) / pc.f_tol)))
+            print(f"{snr:.0f} dB, matched, {name}: flagged {flagged}/{judged} judged ({found} with an arrival); "
+                  f"largest share of a limit used: {worst:.2f} (1 = at the limit)", flush=True)
+
+
 def cost() -> None:
     p = np.array([3.0, 30.0, 0.5])
     cd = data(20.0, p, SIM["acoustics"], 64, 0)
@@ -124,6 +142,7 @@ def cost() -> None:
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cost", action="store_true", help="time the check instead")
+    ap.add_argument("--false-alarms", action="store_true", help="matched data only, 400 acquisitions per row")
     ap.add_argument("-n", type=int, default=8, help="acquisitions per field-of-view position (default 8)")
     a = ap.parse_args()
-    cost() if a.cost else stats(a.n)
+    cost() if a.cost else false_alarms() if a.false_alarms else stats(a.n)

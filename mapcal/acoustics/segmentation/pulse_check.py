@@ -43,9 +43,10 @@ _MOST = 0.5  # share of the checked acquisitions that must mismatch for the data
 class PulseCheck:
     """Per acquisition (n_acq,): ``rho`` normalised correlation, ``f_ratio`` data / template centre frequency,
     ``centre_hz`` the data's centre frequency (the template's mean frequency times f_ratio), ``lag_s`` energy
-    centroid of the data minus the template's (s), ``snr_db`` combined matched-filter SNR of the checked
-    elements, ``checked`` (enough signal to judge), ``mismatch``. NaN where not checked. ``configured_hz`` the
-    template's mean frequency; ``configured`` says where the template came from (for the warning)."""
+    centroid of the data minus the template's (s), ``snr_db`` mean matched-filter power SNR of the checked
+    elements, ``checked`` (enough signal to judge), ``mismatch``, the limits ``rho_min`` and ``f_tol`` (on
+    |f_ratio − 1|; both widen with the noise). NaN where not run (no arrival). ``configured_hz`` the template's
+    mean frequency; ``configured`` says where the template came from (for the warning)."""
 
     rho: np.ndarray
     f_ratio: np.ndarray
@@ -56,8 +57,8 @@ class PulseCheck:
     mismatch: np.ndarray
     configured_hz: float
     configured: str
-    rho_min: np.ndarray | None = None  # (n_acq,) the limits applied to rho and |f_ratio - 1| (they widen with the noise)
-    f_tol: np.ndarray | None = None
+    rho_min: np.ndarray
+    f_tol: np.ndarray
 
     def lines(self, i: int) -> list[str]:
         """Text for ``mapcal segment --explain``: acquisition i's figures and the limits."""
@@ -87,10 +88,6 @@ class _Ref:
     L: int
     f: float  # template lag-1 frequency (cycles / sample)
     tab: np.ndarray  # (3, J): n_all, e2, centroid (the kernel's table)
-
-    @property
-    def J(self) -> int:
-        return int(self.F.shape[0])
 
 
 _J = 16  # sub-sample shifts tabulated
