@@ -121,6 +121,16 @@ def test_pulse_from_another_element_is_flagged():
     assert "replace the NPZ's 'pulse'" in pulse_check.dataset_warning(res)
 
 
+def test_clipped_windows_are_left_out():
+    # a near source at int16 full scale (no headroom): the clipped elements are skipped, not called a mismatch
+    cfg = config_from_dict({"acquisition": {"snr_db": 20.0, "full_scale_headroom_db": 0.0}, "acoustics": SIM["acoustics"]})
+    cd = synthesize(np.array([[0.0, 12.0, 0.0]] * 3), cfg, np.random.default_rng(1), source_axis_in_image=FACING_PROBE)
+    assert cd.rf.max() == 32767
+    res = segment(cd)
+    assert res.ok.all() and np.all(res.quality & arrivals.CLIPPED)
+    assert res.pulse_check.checked.all() and not flagged(res).any()
+
+
 def test_segment_command_warns_once_and_exits_0(tmp_path, capsys):
     point = np.array([2.0, 30.0, 0.3])
     data_at(25.0, point, SIM["acoustics"], n=8, pulse=None).save(tmp_path / "nopulse.npz")

@@ -128,10 +128,13 @@ def check(rf: np.ndarray, t0: np.ndarray, fs: float, c_mm_s: float, tmpl: Templa
           element_amplitude: np.ndarray, noise_sd: np.ndarray, ok: np.ndarray, configured: str = "") -> PulseCheck:
     """The pulse check of acquisitions (A,): ``rf`` (A, n, S) the linear array's raw data, ``t0`` (A,) s,
     ``dist_mm`` (A, n) fitted one-way paths (NaN unused), ``element_amplitude`` (A, n), ``noise_sd`` (A,) σ per
-    sample (input units), ``ok`` (A,). Pure: reads only the N_ELEMENTS strongest elements' windows."""
+    sample (input units), ``ok`` (A,). Pure: reads only the windows of the N_ELEMENTS strongest elements whose
+    window is inside the record and not clipped (int16 full scale)."""
     R = _ref(tmpl)
     out = np.empty((rf.shape[0], 6))
-    par = np.array([fs, c_mm_s, tmpl.ref, R.f, RHO_TOL, Z, R.m, R.L, min(N_ELEMENTS, rf.shape[1]), F_RATIO_TOL], float)
+    clip = 32767.0 if rf.dtype == np.int16 else np.inf  # int16 full scale: clipped windows are skipped
+    par = np.array([fs, c_mm_s, tmpl.ref, R.f, RHO_TOL, Z, R.m, R.L, min(N_ELEMENTS, rf.shape[1]), F_RATIO_TOL, clip],
+                   float)
     _kernel(rf, np.asarray(t0, float), dist_mm, element_amplitude, np.asarray(noise_sd, float), ok, R.F, R.tab, par,
             out)  # few arguments: numba's dispatch costs ~1 us per argument
     rho, f_ratio, lag_smp, snr, rho_min, f_tol = out.T
@@ -148,8 +151,8 @@ def _kernel(rf, t0, dist, amp, noise_sd, ok, F, tab, par, out):
     where no arrival
     or no usable element. The K strongest elements with a fitted path; each one's window of Lw samples from
     the fitted template-start lag − m, DC removed, against the template shifted by the nearest of J fractions.
-    tab (3, J): _Ref.n_all, e2, centroid; par: fs, c, ref, f, RHO_TOL, Z, m, L, K, F_RATIO_TOL."""
-    fs, c, ref, f_t, rho_tol, z, f_tol = par[0], par[1], par[2], par[3], par[4], par[5], par[9]
+    tab (3, J): _Ref.n_all, e2, centroid; par: fs, c, ref, f, RHO_TOL, Z, m, L, K, F_RATIO_TOL, clip level."""
+    fs, c, ref, f_t, rho_tol, z, f_tol, clip = par[0], par[1], par[2], par[3], par[4], par[5], par[9], par[10]
     m, L, K = int(par[6]), int(par[7]), int(par[8])
     n_all, e2, cen = tab[0], tab[1], tab[2]
     A, n, S = rf.shape
@@ -164,7 +167,7 @@ def _kernel(rf, t0, dist, amp, noise_sd, ok, F, tab, par, out):
         s2 = noise_sd[a] ** 2
         num = sig = r1 = e2s = p_sum = p_pos = 0.0
         used = 0
-        for _ in range(K):
+        while used < K:
             best, kb = 0.0, -1
             for i in range(n):
                 v = amp[a, i]
@@ -181,9 +184,13 @@ def _kernel(rf, t0, dist, amp, noise_sd, ok, F, tab, par, out):
             if k0 < 0 or k0 + Lw > S:
                 continue
             mean = 0.0
+            clipped = False
             for t in range(Lw):
                 x[t] = rf[a, kb, k0 + t]
                 mean += x[t]
+                clipped |= x[t] >= clip or x[t] <= -clip - 1
+            if clipped:  # a clipped pulse is not the pulse's shape: take the next element
+                continue
             mean /= Lw
             yr = yq = 0.0
             for t in range(Lw):
