@@ -79,7 +79,7 @@ def explain(data, index: int, settings, path) -> str:
     ax.set_title(f"acquisition {index}: envelope (dB)", fontsize=10)
     ax.legend(loc="lower right", fontsize=8)
     fig.text(0.01, 0.005, "\n".join(lines), fontsize=8, va="bottom")
-    fig.subplots_adjust(bottom=max(0.17, 0.05 + 0.018 * len(lines)))
+    fig.subplots_adjust(bottom=max(0.17, 0.09 + 0.02 * len(lines)))
     from mapcal.fileio import atomic_write_bytes  # noqa: PLC0415
     import io  # noqa: PLC0415
 
