@@ -11,6 +11,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+# one BLAS thread, as the CLI uses (mapcal.cli._one_blas_thread), before any test module imports numpy
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}

@@ -133,3 +133,21 @@ def test_bad_config(tmp_path, dataset):
     (tmp_path / "c.toml").write_text("[calibration]\nmethd = 'ml'\n")
     code, _, err = run_cli("calibrate", "--observations", str(tmp_path / "obs.csv"), "--config", str(tmp_path / "c.toml"))
     assert code == 2 and "unknown key 'calibration.methd'" in err
+
+
+@pytest.mark.parametrize("user_value, expected", [(None, 1), ("2", 2)])
+def test_the_cli_uses_one_blas_thread_unless_the_user_chose(user_value, expected):
+    """mapcal's many small linear-algebra problems run on one BLAS thread (a multi-threaded BLAS on a busy machine
+    was 20-30x slower on the paper-code estimator's SVDs); OPENBLAS_NUM_THREADS set by the user wins."""
+    import subprocess
+    import sys
+
+    from conftest import ENV
+
+    env = {k: v for k, v in ENV.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    if user_value is not None:
+        env["OPENBLAS_NUM_THREADS"] = user_value
+    code = ("import numpy, mapcal.cli as c; c._one_blas_thread(); from threadpoolctl import threadpool_info; "
+            "print(max(i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    assert int(out.strip()) == expected

@@ -75,6 +75,24 @@ def _default_mujoco_gl() -> None:
         os.environ["MUJOCO_GL"] = "egl"
 
 
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _one_blas_thread() -> None:
+    """mapcal's linear algebra is many small problems, for which a multi-threaded BLAS only adds overhead, and on a
+    busy machine a lot of it (a 6480 x 80 SVD: 0.09 s on one thread, 2-3 s on two threads at load 6). Unless the
+    user set one of ``BLAS_THREAD_VARIABLES``, use one BLAS thread: through the environment for libraries not yet
+    loaded and for child processes, and through threadpoolctl for those already loaded."""
+    if any(v in os.environ for v in BLAS_THREAD_VARIABLES):
+        return
+    for v in BLAS_THREAD_VARIABLES:
+        os.environ[v] = "1"
+    if "numpy" in sys.modules:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1, user_api="blas")
+
+
 def _cmd(module: str, function: str):
     """The handler of a command: ``function`` of ``mapcal.cli.<module>``, imported when the command runs (so
     ``mapcal --help`` and a bad option stay fast)."""
@@ -226,6 +244,7 @@ def _stop_on_signals() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     _default_mujoco_gl()
+    _one_blas_thread()
     args = build_parser().parse_args(argv)
     if args.command in ("run", "rehearse"):
         _stop_on_signals()
