@@ -123,6 +123,17 @@ def test_bad_config_exits_2_without_motion(tmp_path, text, message):
 
 
 @pytest.mark.slow
+def test_the_runs_segmentation_settings_reach_the_segmenter(tmp_path):
+    """[segmentation] in the run's config is what the protocol segments with: a range gate that ends before the
+    element (5 mm; it sits ~30 mm from the arrays) leaves the midplane search without a signal."""
+    cfg = tmp_path / "gate.toml"
+    cfg.write_text(SMALL + "[segmentation]\nmax_range_mm = 5.0\n")
+    code, _, stderr = mapcal("rehearse", "--config", str(cfg), "--out", str(tmp_path / "run"), "--quiet",
+                             "--no-recording")
+    assert code == 2 and "midplane search found no signal" in stderr, stderr
+
+
+@pytest.mark.slow
 def test_geometric_rehearsal(tmp_path):
     code, stdout, stderr = mapcal("rehearse", "--geometric", "--out", str(tmp_path / "geo"))
     assert code == 0, stderr

@@ -47,9 +47,10 @@ class Rig:
     links: Callable[[], object] | None = None
 
 
-def _measure(receiver: Receiver):
+def _measure(receiver: Receiver, config: Config):
+    """One acquisition and its segmentation with the run's ``[segmentation]`` settings."""
     data = receiver.acquire()
-    return data, segment(data)
+    return data, segment(data, config.segmentation)
 
 
 def reference_pose(rig: Rig, config: Config) -> np.ndarray:
@@ -72,7 +73,7 @@ def _search_at(rig: Rig, config: Config, start: np.ndarray) -> tuple[dict, np.nd
 
     def acquire(offset_mm: float) -> float:
         rig.arm.move_l(transform_m_to_pose(target(offset_mm)), proto.linear_speed, proto.linear_acceleration)
-        data, seg = _measure(rig.receiver)
+        data, seg = _measure(rig.receiver, config)
         amplitude = float(seg.amplitude[0]) if seg.ok[0] else 0.0
         rig.recorder.log_midplane_sample(rig.arm, offset_mm, amplitude, data, seg)
         return amplitude
@@ -89,7 +90,7 @@ def _search_at(rig: Rig, config: Config, start: np.ndarray) -> tuple[dict, np.nd
                          "element is in front of the linear array at the home pose")
     corrected = target(result.offset_mm)
     rig.arm.move_l(transform_m_to_pose(corrected), proto.linear_speed, proto.linear_acceleration)
-    _, seg = _measure(rig.receiver)
+    _, seg = _measure(rig.receiver, config)
     if not seg.ok[0]:
         raise InputError("no arrival at the midplane pose; the element is out of the arrays' range")
     return record, corrected, seg
@@ -117,7 +118,7 @@ def find_midplane(rig: Rig, config: Config, start_pose: np.ndarray) -> tuple[dic
         corrected = _shift_lateral(corrected, config, shift)
         rig.arm.move_l(transform_m_to_pose(corrected), config.protocol.linear_speed,
                        config.protocol.linear_acceleration)
-        _, seg = _measure(rig.receiver)
+        _, seg = _measure(rig.receiver, config)
         if not seg.ok[0]:
             raise InputError("no arrival after centring the element on the second array's plane")
     element_image = np.array([seg.lateral_mm[0], seg.range_mm[0], 0.0])
@@ -168,7 +169,7 @@ def acquire_all(rig: Rig, config: Config, run: RunDirectory, plan: Plan, *, prog
         t1 = time.perf_counter()
         data = rig.receiver.acquire()
         t2 = time.perf_counter()
-        seg = segment(data)
+        seg = segment(data, config.segmentation)
         t3 = time.perf_counter()
         image = seg.position_mm()[0]
         acq = Acquisition(
