@@ -111,14 +111,15 @@ def arrivals(elements_mm: np.ndarray, src: np.ndarray, axis: np.ndarray, r_direc
     element along its axis. Floor and a side wall: image sources mirrored about planes beyond the element
     (normal along image y and ±x, distance drawn in wall_distance_mm), amplitude wall_gain. Image amplitudes
     are the direct wave's per element times gain·r/r_image (the disc's back lobe is not modelled).
-    Shadowing: where the disc's axis is more than shadow_tilt_deg off the direction to the image origin, the
-    direct wave is multiplied by shadow_gain."""
+    Shadowing, per ray: where the direction from the disc to an element is more than shadow_tilt_deg off the
+    disc's axis (the element tilted away from that part of the array), the holder's rim shadows the direct path
+    and its wave is multiplied by shadow_gain; the later arrivals (other paths) are not."""
     n = src.shape[0]
     rs, gs = [r_direct], [np.ones_like(r_direct)]
-    if cfg.shadow_tilt_deg > 0:  # tilted away from the probe (the image origin): the direct path is shadowed
-        to_probe = -src / np.maximum(np.linalg.norm(src, axis=1, keepdims=True), 1e-9)
-        tilt = np.degrees(np.arccos(np.clip(np.sum(to_probe * axis, axis=1), -1.0, 1.0)))
-        gs[0] = np.where((tilt > cfg.shadow_tilt_deg)[:, None], cfg.shadow_gain, 1.0) * gs[0]
+    if cfg.shadow_tilt_deg > 0:  # the angle at the disc between its axis and the ray to each element (n, m)
+        cos_ray = np.einsum("nmk,nk->nm", elements_mm[None] - src[:, None, :], axis) / np.maximum(r_direct, 1e-9)
+        tilt = np.degrees(np.arccos(np.clip(cos_ray, -1.0, 1.0)))
+        gs[0] = np.where(tilt > cfg.shadow_tilt_deg, cfg.shadow_gain, 1.0) * gs[0]
     if cfg.element_echo_delay_s > 0:  # the element's own reverberation: the same moveout, a fixed delay
         rs.append(r_direct + c_mm_s * cfg.element_echo_delay_s)
         gs.append(np.full_like(r_direct, cfg.element_echo_gain))

@@ -81,6 +81,12 @@ class CalibrationConfig(Section):
                                        "rotation (worst axis) is above this returns no X but the reason")
     max_sd_translation_mm: float = Field(1.0, gt=0, le=1000, description="the same limit for X's translation "
                                          "(worst direction)")
+    reject_outliers: bool = Field(True, description="ml: exclude acquisitions whose localisation is inconsistent "
+                                  "with the rest (gross errors, e.g. an echo picked) before the final fit and its "
+                                  "covariance (mapcal.calibration.outliers)")
+    outlier_alpha: float = Field(1e-3, gt=0, le=0.1, description="size of that test: the chance that a good "
+                                 "acquisition is excluded (chi-square quantile 1 - alpha of its residual in the "
+                                 "data's robust scatter)")
 
 
 # -------------------------------------------------------------------------------------------- acoustics
@@ -211,9 +217,10 @@ class AcousticsConfig(Section):
     wall_distance_mm: tuple[float, float] = Field(
         (4.0, 20.0), description="acoustics-only runs: distance (min, max) of the floor/wall planes beyond the "
         "element, mm (the simulated rig uses the tank's real planes)")
-    shadow_tilt_deg: float = Field(0.0, ge=0, le=90, description="the direct path is partly shadowed (x shadow_gain) "
-                                   "at poses where the disc's axis is more than this off the direction to the probe "
-                                   "(element tilted away), so the post echo can be the strongest arrival; 0: never")
+    shadow_tilt_deg: float = Field(0.0, ge=0, le=90, description="the direct path is partly shadowed by the holder's "
+                                   "rim (x shadow_gain) on every ray that leaves the disc more than this off its axis "
+                                   "(element tilted away from that part of the array), so the post echo can be the "
+                                   "strongest arrival; 0: never")
     shadow_gain: float = Field(0.5, ge=0, le=1, description="direct-path amplitude factor when shadowed")
     feedthrough_counts: float = Field(0.0, ge=0, le=32767, description="pulser feed-through burst at the trigger "
                                       "(t = 0 after firing) on every channel, peak counts; 0: none")

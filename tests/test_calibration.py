@@ -148,9 +148,51 @@ def test_robust_loss_resists_outliers():
     bad = np.random.default_rng(0).choice(len(obs), 20, replace=False)
     image[bad, 1] += 15.0  # 20 gross segmentation failures
     dirty = Observations.build(obs.pose, obs.point, obs.tcp_pose, image)
-    plain = transform_error(calibrate(dirty, CalibrationConfig(noise=noise)).image_to_tcp, truth.image_to_tcp)
-    robust = transform_error(calibrate(dirty, CalibrationConfig(noise=noise, robust_loss="cauchy")).image_to_tcp, truth.image_to_tcp)
+    plain_cfg = CalibrationConfig(noise=noise, reject_outliers=False)
+    plain = transform_error(calibrate(dirty, plain_cfg).image_to_tcp, truth.image_to_tcp)
+    robust_cfg = CalibrationConfig(noise=noise, robust_loss="cauchy", reject_outliers=False)
+    robust = transform_error(calibrate(dirty, robust_cfg).image_to_tcp, truth.image_to_tcp)
     assert robust[1] < 0.5 * plain[1] and robust[1] < 0.5
+
+
+@pytest.mark.parametrize("array", ["biplane", "linear"])
+def test_gross_error_screen_excludes_exactly_the_gross_rows(array):
+    """Rows shifted 6 mm in range/axial (an echo picked) are excluded, and only they; X is then as good as from
+    the clean rows; calibration.json lists each with its reason."""
+    noise = NoiseModel(lateral_mm=0.05, axial_mm=0.05, elevation_mm=0.1, range_mm=0.05, midplane_mm=0.05)
+    obs, truth = _dataset(6, array, noise=noise)
+    bad = np.random.default_rng(1).choice(np.flatnonzero(~obs.midplane), 25, replace=False)
+    image, rng_mm = obs.image_mm.copy(), obs.range_mm.copy()
+    image[bad, 1] += 6.0
+    rng_mm[bad] += 6.0
+    dirty = Observations.build(obs.pose, obs.point, obs.tcp_pose, image, rng_mm, obs.midplane_flag)
+    cfg = CalibrationConfig(noise=noise)
+    result = calibrate(dirty, cfg)
+    excluded = {(e["pose"], e["point"]) for e in result.excluded}
+    gross = {(int(obs.pose[i]), int(obs.point[i])) for i in bad}
+    clean = calibrate(obs.subset(~np.isin(np.arange(len(obs)), bad)), cfg)
+    # every gross row, plus what the test's size alpha excludes from the clean rows too (at most a chance row)
+    assert excluded == gross | {(e["pose"], e["point"]) for e in clean.excluded} and len(clean.excluded) <= 2
+    assert result.n_acquisitions == len(obs) - len(excluded)
+    doc = result.to_json()
+    assert doc["n_excluded"] == len(excluded)
+    assert all(e["residual_norm_mm"] > 3.0 and "gross error" in e["reason"] for e in doc["excluded"]
+               if (e["pose"], e["point"]) in gross)
+    np.testing.assert_allclose(result.image_to_tcp, clean.image_to_tcp, atol=1e-9)
+    try:  # without the screen: refused (the gross rows inflate the chi-square) or far worse
+        off = calibrate(dirty, CalibrationConfig(noise=noise, reject_outliers=False))
+        assert transform_error(result.image_to_tcp, truth.image_to_tcp)[1] < 0.2 * transform_error(
+            off.image_to_tcp, truth.image_to_tcp)[1]
+    except Unobservable:
+        pass
+
+
+def test_gross_error_screen_keeps_clean_data():
+    """On Gaussian data the screen excludes about alpha of the rows (its size), not more."""
+    noise = NoiseModel()
+    obs, _ = _dataset(5, "biplane", noise=noise)
+    result = calibrate(obs, CalibrationConfig(noise=noise, outlier_alpha=1e-3))
+    assert len(result.excluded) <= 3, result.excluded
 
 
 def test_paper_metrics():

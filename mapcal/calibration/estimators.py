@@ -35,6 +35,7 @@ from .geometry import make_transform
 from .handeye import METHODS as HANDEYE_METHODS  # the AX=XB solvers, named once in handeye.py
 from .observability import require_observable
 from .observations import Observations, check_pure_translations
+from .outliers import screen
 from .paper_code import paper_code
 from .registration import pose_groups, register_partial, register_points, roll_transform
 
@@ -81,9 +82,23 @@ def joint_ml(obs: Observations, cfg: CalibrationConfig) -> CalibrationResult:
         x0, c0 = _base_aligned_solution(obs, cfg)
     except InputError:  # too few registrable groups: start from the linear BXp closed form over every row
         x0, c0 = _linear_closed_form(_as_in_plane(obs))
-    x, c, cov, chi2 = fit_joint(obs, cfg.noise, x0, c0, robust_loss=cfg.robust_loss, robust_scale=cfg.robust_scale)
-    notes = [f"reduced chi-square {chi2:.3f} (1 when the noise model is right); covariance scaled by it"]
-    return _result("ml", obs, cfg, x, c, cov[:6, :6], notes)
+    notes, rows, inlier, excluded = [], obs, None, []
+    if cfg.reject_outliers:  # the gross-error screen (outliers.py): robust fit, chi-square test, refit on the rest
+        ge = screen(obs, cfg, x0, c0)
+        inlier, excluded = ge.inlier, ge.records(obs)
+        x0, c0 = ge.x, ge.c
+        if excluded:
+            rows = obs.subset(inlier)
+            check_observations(rows, cfg)
+        notes.append(f"gross-error screen: {len(excluded)} of {len(obs)} acquisitions excluded (chi-square test at "
+                     f"alpha {cfg.outlier_alpha:g} in the data's robust scatter)")
+    x, c, cov, chi2 = fit_joint(rows, cfg.noise, x0, c0, robust_loss=cfg.robust_loss, robust_scale=cfg.robust_scale)
+    notes.append(f"reduced chi-square {chi2:.3f} (1 when the noise model is right); covariance scaled by it")
+    result = _result("ml", rows, cfg, x, c, cov[:6, :6], notes)
+    if inlier is not None:  # residuals of every row at the final X (the excluded rows' show how far off they are)
+        result.residuals_mm = unwhitened_residuals(obs, cfg.noise, x, c)
+        result.inlier, result.excluded = inlier, excluded
+    return result
 
 
 def _handeye_method(name: str, pairing: str = "star", label: str | None = None):

@@ -35,10 +35,14 @@ class CalibrationResult:
     n_poses: int
     covariance: np.ndarray | None = None
     notes: list[str] = field(default_factory=list)
+    excluded: list[dict] = field(default_factory=list)  # rows the gross-error screen excluded (outliers.py)
+    inlier: np.ndarray | None = None  # (n,) bool: the rows of residuals_mm the fit used (None: all)
 
     @property
     def residual_rms_mm(self) -> float:
-        return float(np.sqrt(np.nanmean(self.residuals_mm**2)))
+        """RMS residual (mm) over the rows the fit used (the excluded rows' residuals are in residuals_mm too)."""
+        res = self.residuals_mm if self.inlier is None else self.residuals_mm[self.inlier]
+        return float(np.sqrt(np.nanmean(res**2)))
 
     def to_json(self) -> dict:
         out = {
@@ -55,6 +59,9 @@ class CalibrationResult:
             sd = np.sqrt(np.diag(self.covariance))
             out["sd_rotation_deg"] = np.degrees(sd[:3]).tolist()
             out["sd_translation_mm"] = sd[3:].tolist()
+        if self.inlier is not None:
+            out["n_excluded"] = len(self.excluded)
+            out["excluded"] = self.excluded
         if self.notes:
             out["notes"] = self.notes
         return out

@@ -75,6 +75,7 @@ def _check_points(points: np.ndarray, mask: np.ndarray, ids, what: str) -> None:
 
 def _wmean(points: np.ndarray, weights: np.ndarray) -> np.ndarray:
     w = weights.astype(float)
+    points = np.where(w[..., None] > 0, points, 0.0)  # padding holds NaN (PoseGroups.take): 0 * NaN is NaN
     return np.einsum("gk,gki->gi", w, points) / w.sum(axis=1, keepdims=True)
 
 

@@ -42,7 +42,8 @@ def calibrate_command(args) -> int:
     if args.out:
         atomic_write_json(args.out, doc)
         print(f"wrote {args.out}: method {result.method}, {result.n_poses} poses, {result.n_acquisitions} "
-              f"acquisitions, residual RMS {result.residual_rms_mm:.3f} mm", file=sys.stderr)
+              f"acquisitions{f' ({len(result.excluded)} excluded as gross errors)' if result.inlier is not None else ''}, "
+              f"residual RMS {result.residual_rms_mm:.3f} mm", file=sys.stderr)
     else:
         print(json.dumps(doc, indent=2))
     return 0

@@ -190,7 +190,9 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
     print(f"{n_ok}/{len(plan.tcp_pose)} acquisitions found the element; acquisition {t_acq:.1f} s, "
           f"total {time.perf_counter() - t0:.1f} s; estimated real-arm motion time "
           f"{plan.duration_optimised_s / 60:.1f} min (grid order {plan.duration_naive_s / 60:.1f} min)")
-    print(f"calibration ({default.method}): residual RMS {default.residual_rms_mm:.3f} mm -> {run.path / 'calibration.json'}")
+    excluded = f", {len(default.excluded)} acquisitions excluded as gross errors" if default.inlier is not None else ""
+    print(f"calibration ({default.method}): residual RMS {default.residual_rms_mm:.3f} mm{excluded} -> "
+          f"{run.path / 'calibration.json'}")
     if recorder.path is not None:
         print(f"recording {recorder.path} ({recorder.path.stat().st_size / 1e6:.1f} MB), report {run.path / 'report.html'}")
     if sequence is not None:

@@ -75,7 +75,7 @@ def summary_markdown(summary: dict, result) -> str:
         lines.append(f"SD rotation (deg, TCP x y z): {', '.join(f'{v:.3f}' for v in np.degrees(sd[:3]))}  ")
         lines.append(f"SD translation (mm): {', '.join(f'{v:.3f}' for v in sd[3:])}  ")
     lines.append(f"residual RMS {result.residual_rms_mm:.3f} mm, {result.n_acquisitions} acquisitions, "
-                 f"{result.n_poses} poses")
+                 f"{result.n_poses} poses" + (f", {len(result.excluded)} excluded as gross errors" if result.excluded else ""))
     lines += ["", "| method | internal precision | external precision | internal accuracy | external accuracy |",
               "|---|---|---|---|---|"]
     for r in table1_rows(summary):
@@ -197,6 +197,14 @@ def render_html(run, config, obs, summary: dict, figures: list[tuple[str, bytes]
     parts.append(unc)
     parts.append(f"<p>Element in Base: {', '.join(f'{v:.3f}' for v in result.element_in_base_mm)} mm; residual RMS "
                  f"{result.residual_rms_mm:.3f} mm over {result.n_acquisitions} rows, {result.n_poses} poses.</p>")
+    if result.inlier is not None:  # the gross-error screen (mapcal.calibration.outliers, docs/estimators.md)
+        parts.append(f"<p>Gross-error screen: {len(result.excluded)} of {len(result.inlier)} acquisitions excluded "
+                     "before the fit (their localisation is inconsistent with the rigid phantom the others agree on, "
+                     "e.g. a later arrival picked instead of the direct wave).</p>")
+        if result.excluded:
+            parts.append(_table(["pose", "point", "residual (mm)", "χ² / dof", "reason"], [
+                [str(e["pose"]), str(e["point"]), f"{e['residual_norm_mm']:.2f}", f"{e['statistic']:.3g} / {e['dof']}",
+                 html.escape(e["reason"])] for e in result.excluded]))
 
     hold = summary["holdout"]
     parts.append("<h2>Accuracy and precision (as the paper's Table 1)</h2>")

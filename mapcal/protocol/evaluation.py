@@ -136,6 +136,10 @@ def report_run(run: RunDirectory, config: Config, recorder=None, *, rig_frames=N
         raise InputError("no acquisition found the element: nothing to calibrate (check the element and SNR)")
     summary = evaluate(obs, config, run.truth, int(run.run.get("seed") or 0))
     default = summary["results"][summary["default"]]
+    index = {(a.group, a.point): a.index for a in run.acquisitions(rf=False) if a.ok}
+    for entry in default.excluded:  # name the excluded rows by acquisition file (a midplane row by its search)
+        key = "midplane_search" if entry["midplane"] else "acquisition"
+        entry[key] = entry["point"] if entry["midplane"] else index.get((entry["pose"], entry["point"]))
     run.write_json("calibration.json", default.to_json())
     run.write_json("evaluation.json", {k: v for k, v in summary.items() if k != "results"})
     residual_figure(run.path / "residuals.png", obs, default, f"{run.path.name}: {default.method} residuals")
