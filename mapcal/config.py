@@ -84,7 +84,7 @@ class CalibrationConfig(Section):
     reject_outliers: bool = Field(True, description="ml: exclude acquisitions whose localisation is inconsistent "
                                   "with the rest (gross errors, e.g. an echo picked) before the final fit and its "
                                   "covariance (mapcal.calibration.outliers)")
-    outlier_alpha: float = Field(1e-3, gt=0, le=0.1, description="size of that test: the chance that a good "
+    outlier_alpha: float = Field(1e-4, gt=0, le=0.1, description="size of that test: the chance that a good "
                                  "acquisition is excluded (chi-square quantile 1 - alpha of its residual in the "
                                  "data's robust scatter)")
 

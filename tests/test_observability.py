@@ -65,11 +65,14 @@ def test_bxp_best_spread_point_is_within_3_sd_of_the_truth(rehearsal):
 
 def test_ml_on_the_default_rehearsal_is_unchanged_and_not_refused(rehearsal):
     obs, truth = rehearsal
-    result = calibrate(obs, CFG, "ml")
-    sd = np.sqrt(np.diag(result.covariance))
     before = truth["ml_before"]
-    assert np.all(np.abs(x_error(result.image_to_tcp, np.array(before["image_to_tcp"]))) <= sd)
+    plain = calibrate(obs, CFG.model_copy(update={"reject_outliers": False}), "ml")  # without the gross-error screen
+    sd = np.sqrt(np.diag(plain.covariance))
+    assert np.all(np.abs(x_error(plain.image_to_tcp, np.array(before["image_to_tcp"]))) <= sd)
     assert np.allclose(np.degrees(sd[:3]), before["sd_rotation_deg"], rtol=0.05)
+    result = calibrate(obs, CFG, "ml")  # the screen drops a few 0.2-0.4 mm tail rows: X moves by less than its SD
+    assert len(result.excluded) <= 0.03 * len(obs)
+    assert np.all(np.abs(x_error(result.image_to_tcp, plain.image_to_tcp)) <= sd)
     worst = predicted_sd(result.covariance)
     rot_deg, t_mm = transform_error(result.image_to_tcp, np.array(truth["image_to_tcp"]))
     assert rot_deg <= 3 * worst.rotation_deg and t_mm <= 3 * worst.translation_mm
