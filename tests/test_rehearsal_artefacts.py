@@ -5,7 +5,8 @@ X against truth within 0.3 mm and 0.2 deg, as the rehearsal's evaluation reports
 Where the element is tilted away, the holder's rim shadows the direct wave and the post echo is the stronger
 arrival; an acquisition whose localisation is then an echo (> 1 mm off the truth, checked here against
 truth.json) must be excluded by the calibration's gross-error screen (docs/estimators.md). The five rehearsals run as
-subprocesses two at a time (~4-5 min on 2 cores); no rerun recording (it does not change the calibration)."""
+subprocesses two at a time: 8 min measured on the shared 2-core machine, before the segmenter's speed-up
+(segmentation was ~40 % of a rehearsal); no rerun recording (it does not change the calibration)."""
 
 from __future__ import annotations
 

@@ -116,14 +116,14 @@ def screen(obs: Observations, cfg: CalibrationConfig, x0: np.ndarray, c0: np.nda
     res, _ = residuals(ms, x, c)
     scale = _scales(res, kind, every)
     x, c, _, _ = fit_joint(obs, _scaled(noise, scale), x, c, robust_loss="cauchy", robust_scale=cfg.robust_scale)
-    inlier = None
-    for _ in range(MAX_ROUNDS):
+    inlier = every
+    for round_ in range(MAX_ROUNDS):
         res, _ = residuals(ms, x, c)
-        scale = _scales(res, kind, every if inlier is None else inlier)
+        scale = _scales(res, kind, inlier)  # first round: every row (the MAD is robust to a minority of outliers)
         z = np.where(used, res / scale[np.maximum(kind, 0)], 0.0)
         stat = (z**2).sum(axis=1)
         new = stat <= threshold
-        if inlier is not None and np.array_equal(new, inlier):
+        if round_ > 0 and np.array_equal(new, inlier):
             break
         inlier = new
         # 3. the plain ML fit on the inliers, from the robust estimate
