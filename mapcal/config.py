@@ -215,8 +215,8 @@ class AcousticsConfig(Section):
     post_gain: float = Field(0.5, ge=0, le=2, description="post echo amplitude over the direct wave")
     wall_gain: float = Field(0.3, ge=0, le=2, description="floor/wall echo amplitude (reflection coefficient)")
     wall_distance_mm: tuple[float, float] = Field(
-        (4.0, 20.0), description="acoustics-only runs: distance (min, max) of the floor/wall planes beyond the "
-        "element, mm (the simulated rig uses the tank's real planes)")
+        (4.0, 20.0), description="distance (min, max) of the floor/wall planes beyond the element, mm, drawn per "
+        "acquisition (in the simulated rig too: they stand in for clutter nearer than the tank's real walls)")
     shadow_tilt_deg: float = Field(0.0, ge=0, le=90, description="the direct path is partly shadowed by the holder's "
                                    "rim (x shadow_gain) on every ray that leaves the disc more than this off its axis "
                                    "(element tilted away from that part of the array), so the post echo can be the "
