@@ -196,7 +196,9 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
     warning = run_warning([a.quality for a in acqs], [a.ok for a in acqs])
     if warning:
         print(warning, file=sys.stderr)
-    print(f"calibration ({default.method}): residual RMS {default.residual_rms_mm:.3f} mm -> {run.path / 'calibration.json'}")
+    excluded = f", {len(default.excluded)} acquisitions excluded as gross errors" if default.inlier is not None else ""
+    print(f"calibration ({default.method}): residual RMS {default.residual_rms_mm:.3f} mm{excluded} -> "
+          f"{run.path / 'calibration.json'}")
     if recorder.path is not None:
         print(f"recording {recorder.path} ({recorder.path.stat().st_size / 1e6:.1f} MB), report {run.path / 'report.html'}")
     if sequence is not None:
