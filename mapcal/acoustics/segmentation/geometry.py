@@ -28,6 +28,7 @@ class _Line:
         self.u, self.n1, self.n2 = u, n1, np.cross(u, n1)
         self.a = (e - self.centre) @ u
         self.n = e.shape[0]
+        self.E = np.ascontiguousarray(self.a[:, None])  # the compiled fit's element table (n, 1)
 
     def predict(self, theta: np.ndarray, idx=None) -> np.ndarray:
         a = self.a if idx is None else self.a[idx]
@@ -55,6 +56,7 @@ class _Points:
     def __init__(self, elements: np.ndarray):
         self.elements = np.asarray(elements, float)
         self.n = self.elements.shape[0]
+        self.E = np.ascontiguousarray(self.elements)  # the compiled fit's element table (n, 3)
 
     def predict(self, theta: np.ndarray, idx=None) -> np.ndarray:
         e = self.elements if idx is None else self.elements[idx]

@@ -1,0 +1,239 @@
+"""Compiled (numba) kernels for the per-acquisition small-system work: the robust Gauss-Newton fit of one-way
+paths, RANSAC hypothesis scoring, envelope picks and the robust noise level. Each loops over acquisitions in
+compiled code, so one acquisition costs what its share of a batch costs (issue 16: one at a time as fast as in
+batches).
+
+Shapes: A acquisitions, n elements (columns), p parameters (2: the linear array's θ = (l, r²), mm and mm²;
+3: a 3-D position s, mm). Distances mm. Compiled on first use and cached on disk (``cache=True``: numba's
+``__pycache__`` next to this file, or ``NUMBA_CACHE_DIR``); where that is not writable numba compiles in memory.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
+
+
+@njit(**_JIT)
+def _model(theta, E, k, p, jac):
+    """One element's predicted path d (mm) and, into ``jac`` (p,), ∂d/∂θ. p = 2: the line, E[k, 0] = element
+    coordinate a along the array, θ = (l, g = r²); p = 3: point elements E[k] (3,), θ = s."""
+    if p == 2:
+        da = theta[0] - E[k, 0]
+        d = np.sqrt(max(da * da + max(theta[1], 0.0), 1e-12))
+        jac[0] = da / d
+        jac[1] = 0.5 / d
+    else:
+        s2 = 0.0
+        for q in range(3):
+            s2 += (theta[q] - E[k, q]) ** 2
+        d = np.sqrt(max(s2, 1e-12))
+        for q in range(3):
+            jac[q] = (theta[q] - E[k, q]) / d
+    return d
+
+
+@njit(**_JIT)
+def _lu_det(M, p):
+    """In-place LU with partial pivoting of M (p, p); returns (det, perm)."""
+    perm = np.arange(p)
+    det = 1.0
+    for c in range(p):
+        piv = c
+        for r in range(c + 1, p):
+            if abs(M[r, c]) > abs(M[piv, c]):
+                piv = r
+        if piv != c:
+            for q in range(p):
+                M[c, q], M[piv, q] = M[piv, q], M[c, q]
+            perm[c], perm[piv] = perm[piv], perm[c]
+            det = -det
+        det *= M[c, c]
+        if M[c, c] == 0.0:
+            return 0.0, perm
+        for r in range(c + 1, p):
+            f = M[r, c] / M[c, c]
+            M[r, c] = f
+            for q in range(c + 1, p):
+                M[r, q] -= f * M[c, q]
+    return det, perm
+
+
+@njit(**_JIT)
+def _lu_solve(LU, perm, b, p):
+    """x with (P⁻¹ L U) x = b for the factors of ``_lu_det``."""
+    x = np.empty(p)
+    for r in range(p):
+        x[r] = b[perm[r]]
+    for r in range(p):
+        for q in range(r):
+            x[r] -= LU[r, q] * x[q]
+    for r in range(p - 1, -1, -1):
+        for q in range(r + 1, p):
+            x[r] -= LU[r, q] * x[q]
+        x[r] /= LU[r, r]
+    return x
+
+
+@njit(**_JIT)
+def _scaled(M, p):
+    """Jacobi scaling of M (p, p): (M / sqrt(|m_ii| |m_jj|), s, ok) with s = 1/sqrt|m_ii| (1 where m_ii = 0);
+    ok False where M has a non-finite entry or a zero diagonal."""
+    s = np.empty(p)
+    ok = True
+    for r in range(p):
+        dg = abs(M[r, r])
+        ok = ok and dg > 0
+        s[r] = 1.0 / np.sqrt(dg) if dg > 0 else 1.0
+    Mn = np.empty((p, p))
+    for r in range(p):
+        for q in range(p):
+            ok = ok and np.isfinite(M[r, q])
+            Mn[r, q] = M[r, q] * s[r] * s[q]
+    return Mn, s, ok
+
+
+@njit(**_JIT)
+def solve_small(M, b, p, rcond):
+    """x with M x = b (p ≤ 3) after Jacobi scaling; (x, ok), x = 0 where M is singular (|det| ≤ rcond scaled)."""
+    Mn, s, ok = _scaled(M, p)
+    x = np.zeros(p)
+    if not ok:
+        return x, False
+    det, perm = _lu_det(Mn, p)
+    if not (np.isfinite(det) and abs(det) > rcond):
+        return x, False
+    bn = np.empty(p)
+    for r in range(p):
+        bn[r] = b[r] * s[r]
+    y = _lu_solve(Mn, perm, bn, p)
+    for r in range(p):
+        x[r] = y[r] * s[r]
+    return x, True
+
+
+@njit(**_JIT)
+def inverse_small(M, p):
+    """M⁻¹ (p ≤ 3) after Jacobi scaling; (inv, ok), NaN where singular (scaled |det| ≤ 1e-14)."""
+    Mn, s, ok = _scaled(M, p)
+    inv = np.full((p, p), np.nan)
+    if not ok:
+        return inv, False
+    det, perm = _lu_det(Mn, p)
+    if not abs(det) > 1e-14:
+        return inv, False
+    e = np.zeros(p)
+    for q in range(p):
+        e[:] = 0.0
+        e[q] = 1.0
+        col = _lu_solve(Mn, perm, e, p)
+        for r in range(p):
+            inv[r, q] = col[r] * s[r] * s[q]
+    return inv, True
+
+
+@njit(**_JIT)
+def _median_sorted(v, m):
+    """Median of the first m entries of the sorted v (mean of the two middle ones)."""
+    return 0.5 * (v[(m - 1) // 2] + v[m // 2])
+
+
+@njit(**_JIT)
+def irls(theta0, d_meas, w_model, E, idx, iterations, huber_k, reject_sigmas, fixed_scale, g_index):
+    """Robust Gauss-Newton of d_i = model(θ, element idx[i]) per acquisition (``_model``): Huber weights (scale
+    1.4826·median|u|, at least 1, re-estimated at the first and the first rejection iteration unless
+    ``fixed_scale``), then rejection of |u| > ``reject_sigmas`` in the last two iterations; u = residual·sqrt(w).
+
+    θ0 (A, p); d_meas (A, n) mm; w_model (A, n) = 1/σ_d² (0: unused); E (n_model, p or 1); idx (n,) int.
+    ``g_index`` ≥ 0: that parameter is kept ≥ 0. Returns θ (A, p), cov (A, p, p) (scaled by max(1, χ²/dof)),
+    final weights w (A, n), ok (A,)."""
+    A, p = theta0.shape
+    n = d_meas.shape[1]
+    n_huber = max(1, iterations - 2)
+    theta_out = theta0.copy()
+    cov_out = np.full((A, p, p), np.nan)
+    w_out = np.zeros((A, n))
+    ok_out = np.zeros(A, np.bool_)
+    cols = np.empty(n, np.int64)
+    dm = np.empty(n)
+    wm = np.empty(n)
+    sq = np.empty(n)
+    r = np.empty(n)
+    w = np.empty(n)
+    J = np.empty((n, p))
+    jac = np.empty(p)
+    au = np.empty(n)
+    for a in range(A):
+        m = 0
+        for i in range(n):
+            if w_model[a, i] > 0:
+                cols[m] = i
+                dm[m] = d_meas[a, i]
+                wm[m] = w_model[a, i]
+                sq[m] = np.sqrt(w_model[a, i])  # 1/σ
+                m += 1
+        theta = theta_out[a]
+        ok = True
+        scale = 1.0
+        for it in range(iterations + 1):
+            for j in range(m):
+                d = _model(theta, E, idx[cols[j]], p, jac)
+                r[j] = dm[j] - d
+                for q in range(p):
+                    J[j, q] = jac[q]
+            if not fixed_scale and (it == 0 or it == n_huber):
+                if m > 0:
+                    for j in range(m):
+                        au[j] = abs(r[j] * sq[j])
+                    srt = np.sort(au[:m])
+                    scale = max(1.4826 * _median_sorted(srt, m), 1.0)
+                else:
+                    scale = 1.4826
+            for j in range(m):
+                un = abs(r[j] * sq[j]) / scale
+                if it < n_huber:
+                    rob = 1.0 if un <= huber_k else huber_k / max(un, 1e-12)
+                else:
+                    rob = 1.0 if un <= reject_sigmas else 0.0
+                w[j] = wm[j] * rob
+            if it == iterations:
+                break
+            M = np.zeros((p, p))
+            b = np.zeros(p)
+            for j in range(m):
+                for q in range(p):
+                    b[q] += J[j, q] * w[j] * r[j]
+                    for t in range(p):
+                        M[q, t] += J[j, q] * w[j] * J[j, t]
+            tr = 0.0
+            for q in range(p):
+                tr += M[q, q]
+            for q in range(p):
+                M[q, q] += 1e-9 * tr
+            step, good = solve_small(M, b, p, 1e-14)
+            ok = ok and good
+            for q in range(p):
+                theta[q] += step[q]
+            if g_index >= 0:
+                theta[g_index] = max(theta[g_index], 0.0)
+        M = np.zeros((p, p))
+        n_used = 0
+        chi2 = 0.0
+        for j in range(m):
+            if w[j] > 0:
+                n_used += 1
+            chi2 += w[j] * r[j] * r[j]
+            for q in range(p):
+                for t in range(p):
+                    M[q, t] += J[j, q] * w[j] * J[j, t]
+            w_out[a, cols[j]] = w[j]
+        inv, good = inverse_small(M, p)
+        chi2 /= max(n_used - p, 1)
+        f = max(chi2, 1.0)
+        for q in range(p):
+            for t in range(p):
+                cov_out[a, q, t] = inv[q, t] * f
+        ok_out[a] = ok and good and n_used > p
+    return theta_out, cov_out, w_out, ok_out
