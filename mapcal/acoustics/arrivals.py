@@ -40,13 +40,12 @@ def flag_text(q: int) -> str:
 
 
 def noise_power(pw: np.ndarray) -> np.ndarray:
-    """(A,) per-lag noise power of |z|²: median over lags / ln 2 (exact for complex Gaussian noise, and robust to
-    the few lags that hold arrivals, echoes and feed-through), median over the live channels."""
-    med = np.median(pw[..., ::4], axis=-1) / np.log(2.0)  # every 4th lag: 4x cheaper, as good
-    live = med > 0
-    med = np.where(live, med, np.nan)
-    out = np.nanmedian(med, axis=1)
-    return np.where(np.isfinite(out), out, 0.0)
+    """(A,) per-lag noise power of |z|² (A, nc, m): median over lags / ln 2 (exact for complex Gaussian noise, and
+    robust to the few lags that hold arrivals, echoes and feed-through), median over the live channels (compiled:
+    mapcal.acoustics.segmentation.kernels.noise_power; every 4th lag: 4x cheaper, as good)."""
+    from mapcal.acoustics.segmentation import kernels  # noqa: PLC0415 (the segmentation package imports this module)
+
+    return kernels.noise_power(np.ascontiguousarray(pw), 4)
 
 
 def no_moveout_mask(above: np.ndarray, live: np.ndarray, halfwidth: int) -> np.ndarray:

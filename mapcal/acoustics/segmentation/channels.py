@@ -9,6 +9,7 @@ import scipy.fft as sfft
 from mapcal.acoustics import arrivals
 from mapcal.config import SegmentationConfig
 
+from . import kernels
 from .robust import _gather
 from .template import Template
 
@@ -160,24 +161,10 @@ class _Channels:
     def pick_envelope(self, env, kp, inside, gate: float):
         """Per element: template-start lag (window samples) at the envelope maximum within ±gate of kp, refined by
         a parabola through log|z|² (exact for a Gaussian envelope); amplitude (input units); usable (bool)."""
-        tmpl, N = self.tmpl, self.N
-        hi = N - tmpl.length - 1
-        g = int(np.floor(gate + 0.5))
-        k0 = np.rint(kp).astype(np.int64)
-        offs = np.arange(-g - 1, g + 2)
-        ks = k0[..., None] + offs  # gate plus one guard lag on each side
-        e = _gather(env, np.clip(ks, 0, N - 1))
-        valid = (ks >= 1) & (ks <= hi) & (np.abs(ks - kp[..., None]) <= gate + 0.5)
-        valid[..., 0] = valid[..., -1] = False
-        j = np.argmax(np.where(valid, e, -1.0), axis=-1)[..., None]
-        e0, em, ep = (np.take_along_axis(e, j + o, -1)[..., 0] for o in (0, -1, 1))
-        lm, l0, lp = (np.log(np.maximum(v, 1e-30)) for v in (em, e0, ep))
-        den = lm - 2 * l0 + lp
-        frac = np.clip(np.where(den < 0, 0.5 * (lm - lp) / np.where(den < 0, den, -1.0), 0.0), -1.0, 1.0)
-        peak = np.exp(0.5 * (l0 - 0.25 * (lm - lp) * frac))
-        lag = (k0 + offs[j[..., 0]]) + frac
-        amp = peak / tmpl.e2
-        return lag, amp, inside & np.any(valid, axis=-1) & (amp > 0)
+        lag, peak, found = kernels.pick_envelope(env, np.asarray(kp, float), inside, float(gate),
+                                                 self.N - self.tmpl.length - 1)
+        amp = peak / self.tmpl.e2
+        return lag, amp, inside & found & (amp > 0)
 
     def pick_phase(self, z, kp, inside, flip: bool):
         """Per element: template-start lag from the carrier phase at the lag nearest the reference kp (the fitted
@@ -200,7 +187,7 @@ class _Channels:
         tmpl = self.tmpl
         sig2 = noise[:, None] / (2 * tmpl.e2)  # per-sample noise variance
         d2 = tmpl.d2 if phase else tmpl.d2_env
-        var_d = sig2 / np.maximum(amp**2 * d2, 1e-300) * (self.c / self.fs) ** 2
+        var_d = sig2 / np.maximum(np.square(amp, dtype=float) * d2, 1e-300) * (self.c / self.fs) ** 2
         snr_mf = amp * np.sqrt(tmpl.e2 / sig2)
         keep = usable & (snr_mf >= 10 ** (min_snr_db / 20))
         return np.where(keep, 1.0 / np.where(keep, var_d, 1.0), 0.0)

@@ -237,3 +237,192 @@ def irls(theta0, d_meas, w_model, E, idx, iterations, huber_k, reject_sigmas, fi
                 cov_out[a, q, t] = inv[q, t] * f
         ok_out[a] = ok and good and n_used > p
     return theta_out, cov_out, w_out, ok_out
+
+
+@njit(**_JIT)
+def ransac_line(a, d_c, strength, u, min_score, min_range_mm, tol_mm, earliest, min_support, support_fraction):
+    """RANSAC hypotheses of the linear array's linearised model d² − a² = −2 a l + (l² + r²) from element pairs.
+
+    a (nc,) element coordinates along the array (mm); d_c (A, nc) picked paths (mm); strength (A, nc) (> 0: a
+    detection); u (2, K) uniform draws choosing each hypothesis' pair among the detections (the same for every
+    acquisition, so an acquisition's result does not depend on its batch). The best hypothesis has the most
+    inliers (|pred − d| < tol_mm; ties: the stronger set); with ``earliest`` (mapcal.acoustics.arrivals), the
+    earliest one with ≥ max(min_support, support_fraction·most) inliers sharing ≤ 1 with the best. Returns its
+    θ = (l, r²) (A, 2), score (A,) and inliers (A, nc)."""
+    A, nc = d_c.shape
+    K = u.shape[1]
+    theta_out = np.zeros((A, 2))
+    score_out = np.full(A, -1.0)
+    inl_out = np.zeros((A, nc), np.bool_)
+    order = np.empty(nc, np.int64)
+    th = np.empty((K, 2))
+    valid = np.empty(K, np.bool_)
+    cnt = np.empty(K, np.int64)
+    score = np.empty(K)
+    mean_d = np.empty(K)
+    inl = np.empty((K, nc), np.bool_)
+    for ac in range(A):
+        npool = 0
+        s_all = 0.0
+        for c in range(nc):
+            if strength[ac, c] > 0:
+                order[npool] = c
+                npool += 1
+                s_all += strength[ac, c]
+        q = npool
+        for c in range(nc):
+            if not strength[ac, c] > 0:
+                order[q] = c
+                q += 1
+        m = max(npool, 2)
+        den_tie = np.log1p(s_all + 1)
+        for k in range(K):
+            i = min(int(u[0, k] * m), m - 1)
+            j = min(int(u[1, k] * (m - 1)), m - 2)
+            if j >= i:
+                j += 1
+            ei, ej = order[i], order[j]
+            ai, aj = a[ei], a[ej]
+            bi = d_c[ac, ei] ** 2 - ai**2
+            bj = d_c[ac, ej] ** 2 - aj**2
+            da = ai - aj
+            sep = abs(da) > 1e-9
+            l = -(bi - bj) / (2 * da) if sep else 0.0
+            g = bi + 2 * ai * l - l**2
+            valid[k] = sep and npool >= max(min_score, 2) and g >= min_range_mm**2
+            th[k, 0] = l
+            th[k, 1] = max(g, 0.0)
+            n_in = 0
+            s_in = 0.0
+            sd = 0.0
+            for c in range(nc):
+                pred = np.sqrt((a[c] - l) ** 2 + th[k, 1])
+                pool = strength[ac, c] > 0
+                hit = pool and abs(pred - d_c[ac, c]) < tol_mm
+                inl[k, c] = hit
+                if hit:
+                    n_in += 1
+                    s_in += strength[ac, c]
+                if pool:
+                    sd += pred
+            cnt[k] = n_in
+            mean_d[k] = sd / max(npool, 1)
+            score[k] = n_in + 0.5 * np.log1p(s_in) / den_tie if valid[k] else -1.0
+        best = np.argmax(score)
+        if earliest:
+            top = 0
+            for k in range(K):
+                if valid[k] and cnt[k] > top:
+                    top = cnt[k]
+            need = max(min_support, support_fraction * top)
+            pick, low = -1, np.inf
+            for k in range(K):
+                if not (valid[k] and cnt[k] >= need):
+                    continue
+                shared = 0
+                for c in range(nc):
+                    if inl[k, c] and inl[best, c]:
+                        shared += 1
+                if (shared <= 1 or k == best) and mean_d[k] < low:
+                    pick, low = k, mean_d[k]
+            if pick >= 0:
+                best = pick
+        theta_out[ac, 0] = th[best, 0]
+        theta_out[ac, 1] = th[best, 1]
+        score_out[ac] = score[best]
+        inl_out[ac] = inl[best]
+    return theta_out, score_out, inl_out
+
+
+@njit(**_JIT)
+def main_cluster(w, gap):
+    """(A, n) mask of the run of used elements (w > 0, element order) around the strongest one, gaps of at most
+    ``gap`` unused elements bridged (robust._main_cluster)."""
+    A, n = w.shape
+    out = np.zeros((A, n), np.bool_)
+    comp = np.zeros(n, np.int64)
+    for a in range(A):
+        k = 0
+        for i in range(n):
+            if w[a, i] > w[a, k]:
+                k = i
+        # bridged[i]: a used element within ±gap; components: runs of bridged lags
+        cur = 0
+        prev = False
+        for i in range(n):
+            br = False
+            for t in range(max(0, i - gap), min(n, i + gap + 1)):
+                if w[a, t] > 0:
+                    br = True
+                    break
+            if br and not prev:
+                cur += 1
+            comp[i] = cur if br else 0
+            prev = br
+        if comp[k] > 0:
+            for i in range(n):
+                out[a, i] = w[a, i] > 0 and comp[i] == comp[k]
+    return out
+
+
+@njit(**_JIT)
+def pick_envelope(env, kp, inside, gate, hi):
+    """Envelope maximum within ±gate of the predicted lag kp (A, n) (window samples) of env = |z|² (A, n, N)
+    float32, over lags 1..hi, refined by a parabola through log|z|² (float32 as the envelope). Returns the lag
+    (A, n) (kp where none, 0 where kp is not finite), peak |z| (A, n) float32 and whether a lag was in the gate."""
+    A, n, N = env.shape
+    g = int(np.floor(gate + 0.5))
+    lag = np.zeros((A, n))
+    peak = np.zeros((A, n), np.float32)
+    ok = np.zeros((A, n), np.bool_)
+    tiny = np.float32(1e-30)
+    half = np.float32(0.5)
+    for a in range(A):
+        for i in range(n):
+            x = kp[a, i]
+            if not np.isfinite(x):
+                continue
+            lag[a, i] = x
+            k0 = int(np.rint(x))
+            jb = -1
+            eb = np.float32(-1.0)
+            for o in range(-g, g + 1):
+                k = k0 + o
+                if k >= 1 and k <= hi and abs(k - x) <= gate + 0.5:
+                    e = env[a, i, min(max(k, 0), N - 1)]
+                    if jb < 0 or e > eb:
+                        jb, eb = k, e
+            if jb < 0:
+                continue
+            em = env[a, i, min(max(jb - 1, 0), N - 1)]
+            ep = env[a, i, min(max(jb + 1, 0), N - 1)]
+            lm, l0, lp = np.log(max(em, tiny)), np.log(max(eb, tiny)), np.log(max(ep, tiny))
+            den = lm - 2 * l0 + lp
+            frac = np.float32(0.0)
+            if den < 0:
+                frac = min(max(half * (lm - lp) / den, np.float32(-1.0)), np.float32(1.0))
+            peak[a, i] = np.exp(half * (l0 - np.float32(0.25) * (lm - lp) * frac))
+            lag[a, i] = jb + np.float64(frac)
+            ok[a, i] = True
+    return lag, peak, ok
+
+
+@njit(**_JIT)
+def noise_power(pw, stride):
+    """(A,) noise power of |z|² (A, nc, m) float32: per channel the median over every ``stride``-th lag / ln 2
+    (exact for complex Gaussian noise, robust to the few lags holding arrivals), median over the live channels
+    (median > 0); 0 where none is live."""
+    A, nc, m = pw.shape
+    out = np.zeros(A)
+    med = np.empty(nc)
+    ln2 = np.log(2.0)
+    for a in range(A):
+        n_live = 0
+        for c in range(nc):
+            v = np.median(pw[a, c, ::stride])
+            if v > 0:
+                med[n_live] = v / ln2
+                n_live += 1
+        if n_live:
+            out[a] = np.median(med[:n_live])
+    return out

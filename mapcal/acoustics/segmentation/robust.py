@@ -33,18 +33,9 @@ def _gather(x: np.ndarray, k: np.ndarray) -> np.ndarray:
 
 def _main_cluster(w: np.ndarray, gap: int) -> np.ndarray:
     """Mask (A, n) of the run of used elements (w > 0, in element order) around the strongest one, bridging gaps
-    of at most ``gap`` unused elements. The receiving aperture is one run; an isolated far element is a noise
-    pick whose lever arm on the lateral position the robust loss cannot see."""
-    used = w > 0
-    A, n = used.shape
-    c = np.concatenate([np.zeros((A, 1), int), np.cumsum(used, axis=1)], axis=1)
-    lo = np.clip(np.arange(n) - gap, 0, n)
-    hi = np.clip(np.arange(n) + gap + 1, 0, n)
-    bridged = (c[:, hi] - c[:, lo]) > 0  # a used element within ±gap
-    start = bridged & ~np.concatenate([np.zeros((A, 1), bool), bridged[:, :-1]], axis=1)
-    comp = np.cumsum(start, axis=1) * bridged
-    k = np.argmax(w, axis=1)
-    return used & (comp == comp[np.arange(A), k][:, None]) & (comp > 0)
+    of at most ``gap`` unused elements (compiled: ``kernels.main_cluster``). The receiving aperture is one run; an
+    isolated far element is a noise pick whose lever arm on the lateral position the robust loss cannot see."""
+    return kernels.main_cluster(np.asarray(w, float), int(gap))
 
 
 def _irls(model, theta, d_meas, w_model, cfg: SegmentationConfig, fixed_scale: bool = False, g_index=None,
