@@ -29,7 +29,8 @@ _LOOK_BACK_LATERAL_MM = 2.5  # look-back: lateral offsets searched (±, 0.5 mm s
 _LOOK_BACK_POWER = 3.5  # look-back: mean over the aperture of the best of 3 lags' power / noise (noise alone: 1.8)
 _LOOK_BACK_CLIP = 6.0  # ... each element's ratio clipped at this
 _NO_MOVEOUT_FRACTION = 0.7  # share of live coarse channels above threshold at one lag: no moveout
-_MIN_SUPPORT = 3  # coarse elements an earlier arrival needs to be taken (else: retried on every element)
+_MIN_SUPPORT = 3  # coarse elements an earlier arrival needs to be taken (else: retried on every element; the
+# earliest RANSAC hypothesis too: mapcal.acoustics.segmentation.kernels.ransac_line)
 _SUPPORT_FRACTION = 0.3  # ... and this share of the competing arrival's support (a 2x stronger echo reaches
 # further across the aperture than the direct wave)
 
@@ -80,23 +81,6 @@ def earliest_peaks(pw: np.ndarray, above: np.ndarray, k_lo: int, k_hi: int, widt
     j = np.argmax(desc, axis=-1)
     k = np.clip(first + j, 1, m - 2)
     return k, found
-
-
-def earliest_hypothesis(counts: np.ndarray, valid: np.ndarray, pred: np.ndarray, pool: np.ndarray,
-                        best: np.ndarray, inl: np.ndarray) -> np.ndarray:
-    """(A,) index of the RANSAC hypothesis to take: among the valid ones (A, K) with at least 3 and 30 % of the
-    best one's inliers ``counts`` (A, K) and at most one inlier in common with it (inl (A, K, nc): a separate
-    arrival, not a hybrid of a noise pick and the best one's picks), the one whose predicted paths ``pred``
-    (A, K, nc) over the detections ``pool`` (A, nc) are shortest (the earliest arrival); else ``best``."""
-    top = np.max(np.where(valid, counts, 0), axis=1, keepdims=True)
-    rows = np.arange(counts.shape[0])
-    shared = np.sum(inl & inl[rows, best][:, None, :], axis=-1)
-    eligible = valid & (counts >= np.maximum(_MIN_SUPPORT, _SUPPORT_FRACTION * top))
-    eligible &= (shared <= 1) | (np.arange(counts.shape[1]) == best[:, None])
-    n = np.maximum(pool.sum(axis=1), 1)[:, None]
-    mean_d = np.sum(np.where(pool[:, None, :], pred, 0.0), axis=-1) / n
-    k = np.argmin(np.where(eligible, mean_d, np.inf), axis=1)
-    return np.where(eligible.any(axis=1), k, best)
 
 
 @dataclass

@@ -19,6 +19,47 @@ _FINE_BLOCK = 16  # acquisitions per fine-window FFT block
 _COARSE_BAND = 0.99  # share of the template energy kept by the decimated coarse matched filter
 
 
+_FILTERS: dict = {}  # _filters' cache: one run segments every acquisition with the same geometry and pulse
+
+
+def _filters(tmpl: Template, n_el: int, n_samples: int, gate_samples: int, n_coarse: int):
+    """The per-geometry constants of ``_Channels`` (cached; the arrays are read-only): coarse element subset,
+    coarse band (rfft bin range, its share of the template energy, conj. template spectrum, decimation), fine
+    window length N and its analytic matched filter."""
+    key = (id(tmpl), n_el, n_samples, gate_samples, n_coarse)
+    hit = _FILTERS.get(key)
+    if hit is not None and hit[0] is tmpl:
+        return hit[1]
+    nc = min(n_el, n_coarse)
+    coarse_idx = np.unique(np.round(np.linspace(0, n_el - 1, nc)).astype(int))
+    # coarse band: the contiguous rfft bins that hold _COARSE_BAND of |H|², inverse-transformed at reduced length
+    Hs = tmpl.spectrum(n_samples)
+    p = np.abs(Hs) ** 2
+    order = np.argsort(p)[::-1]
+    cum = np.cumsum(p[order]) / p.sum()
+    need = order[: int(np.searchsorted(cum, _COARSE_BAND)) + 1]
+    lo, hi = int(need.min()), int(need.max()) + 1
+    m = min(int(sfft.next_fast_len(max(hi - lo, 8))), Hs.size)
+    lo = max(0, min(lo - (m - (hi - lo)) // 2, Hs.size - m))
+    band_fraction = float(p[lo : lo + m].sum() / p.sum())
+    H_band = np.conj(Hs[lo : lo + m]).astype(np.complex64)
+    # fine window of N samples: template + gate on both sides
+    N = min(int(sfft.next_fast_len(tmpl.length + 2 * gate_samples + 4, real=True)), n_samples)
+    Hn = tmpl.spectrum(N)
+    wgt = np.full(Hn.size, 2.0)  # analytic signal: positive frequencies doubled
+    wgt[0] = 1.0
+    if N % 2 == 0:
+        wgt[-1] = 1.0
+    H_fine = (np.conj(Hn) * wgt).astype(np.complex64)
+    for arr in (coarse_idx, H_band, H_fine):
+        arr.flags.writeable = False
+    out = (coarse_idx, (lo, lo + m), band_fraction, H_band, n_samples / m, N, H_fine)
+    if len(_FILTERS) > 16:
+        _FILTERS.clear()
+    _FILTERS[key] = (tmpl, out)
+    return out
+
+
 class _Channels:
     """Matched filtering of one array's channel data (A, n, S): coarse detection on a subset of elements and
     gated fine delay/amplitude measurements on every element."""
@@ -26,31 +67,10 @@ class _Channels:
     def __init__(self, n_el: int, tmpl: Template, fs: float, n_samples: int, c_mm_s: float,
                  cfg: SegmentationConfig, max_distance_mm: float, n_coarse: int):
         self.tmpl, self.fs, self.S, self.c, self.cfg = tmpl, fs, n_samples, c_mm_s, cfg
-        nc = min(n_el, n_coarse)
-        self.coarse_idx = np.unique(np.round(np.linspace(0, n_el - 1, nc)).astype(int))
         self.max_distance_mm = max_distance_mm
-        # coarse band: the contiguous rfft bins that hold _COARSE_BAND of |H|², inverse-transformed at reduced length
-        Hs = tmpl.spectrum(n_samples)
-        p = np.abs(Hs) ** 2
-        order = np.argsort(p)[::-1]
-        cum = np.cumsum(p[order]) / p.sum()
-        need = order[: int(np.searchsorted(cum, _COARSE_BAND)) + 1]
-        lo, hi = int(need.min()), int(need.max()) + 1
-        m = min(int(sfft.next_fast_len(max(hi - lo, 8))), Hs.size)
-        lo = max(0, min(lo - (m - (hi - lo)) // 2, Hs.size - m))
-        self.band = (lo, lo + m)
-        self.band_fraction = float(p[lo : lo + m].sum() / p.sum())
-        self.H_band = np.conj(Hs[lo : lo + m]).astype(np.complex64)
-        self.dec = n_samples / m  # full-rate samples per decimated sample
-        # fine window of N samples: template + gate on both sides
-        L = tmpl.length
-        self.N = min(int(sfft.next_fast_len(L + 2 * cfg.gate_samples + 4, real=True)), n_samples)
-        Hn = tmpl.spectrum(self.N)
-        wgt = np.full(Hn.size, 2.0)  # analytic signal: positive frequencies doubled
-        wgt[0] = 1.0
-        if self.N % 2 == 0:
-            wgt[-1] = 1.0
-        self.H_fine = (np.conj(Hn) * wgt).astype(np.complex64)
+        self.coarse_idx, self.band, self.band_fraction, self.H_band, self.dec, self.N, self.H_fine = _filters(
+            tmpl, n_el, n_samples, cfg.gate_samples, n_coarse)
+
 
     def decimated_lag(self, d_mm, t0):
         """Decimated template-start lag (float) of a one-way path d (A, …) mm; the inverse of ``distance``."""

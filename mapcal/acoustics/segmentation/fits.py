@@ -3,53 +3,42 @@ linear / bi-plane pipeline of one chunk."""
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from mapcal.acoustics import arrivals
 
+from . import kernels
 from .channels import _Channels
 from .geometry import _Line, _Points
 from .robust import _inverse, _irls, _main_cluster
 
 
-def _ransac_line(line: _Line, idx, d_c, strength, cfg, rng, tol_mm, min_score: int = 3, earliest: bool = False):
-    """Linear array: RANSAC over element pairs of the linearised model d² − a² = −2 a l + (l² + r²), then
-    least squares + Gauss-Newton on the consensus set. Returns θ = (l, r²) (A, 2) and ok (A,)."""
-    A, nc = d_c.shape
-    K = cfg.ransac_hypotheses
-    a = line.a[idx]
-    pool = strength > 0
-    npool = pool.sum(axis=1)
-    order = np.argsort(~pool, axis=1, kind="stable")  # pool members first
-    m = np.maximum(npool, 2)[:, None]
-    i = np.minimum((rng.random((A, K)) * m).astype(int), m - 1)
-    j = np.minimum((rng.random((A, K)) * (m - 1)).astype(int), m - 2)
-    j = j + (j >= i)
-    ei = np.take_along_axis(order, i, 1)
-    ej = np.take_along_axis(order, j, 1)
-    ai, aj = a[ei], a[ej]
-    di, dj = np.take_along_axis(d_c, ei, 1), np.take_along_axis(d_c, ej, 1)
-    bi, bj = di**2 - ai**2, dj**2 - aj**2
-    da = ai - aj
-    sep = np.abs(da) > 1e-9
-    l = np.where(sep, -(bi - bj) / (2 * np.where(sep, da, 1.0)), 0.0)
-    g = bi + 2 * ai * l - l**2
-    valid = sep & (npool[:, None] >= max(min_score, 2)) & (g >= cfg.min_range_mm**2)
-    theta = np.stack([l, np.maximum(g, 0.0)], axis=-1)  # (A, K, 2)
-    pred = np.sqrt((a - theta[..., :1]) ** 2 + theta[..., 1:2])  # (A, K, nc)
-    inl = (np.abs(pred - d_c[:, None, :]) < tol_mm) & pool[:, None, :]
-    tie = np.log1p(np.sum(inl * strength[:, None, :], axis=-1)) / np.log1p(np.sum(strength, axis=-1) + 1)[:, None]
-    score = np.where(valid, inl.sum(-1) + 0.5 * tie, -1)  # most inliers; ties: the stronger set
-    best = np.argmax(score, axis=1)
-    if earliest:  # arrivals: the earliest hypothesis with enough support, not the best-supported one
-        best = arrivals.earliest_hypothesis(inl.sum(-1), valid, pred, pool, best, inl)
-    rows = np.arange(A)
-    W = inl[rows, best].astype(float)
-    theta0 = theta[rows, best]
-    theta1, _, w1, ok1 = _irls(line, theta0, d_c, W, cfg, True, 1, iterations=4, idx=idx)
+@functools.lru_cache(maxsize=16)
+def _draws(seed: int, hypotheses: int, stage: int) -> np.ndarray:
+    """(2, K) uniform draws of RANSAC stage ``stage`` (0, 1, 2: the linear array's strongest-peak, earliest-peak
+    and fine RANSAC; 3-5: the same in the retry), the same for every acquisition: an acquisition's result does
+    not depend on the others in its batch. They are the draws one acquisition alone took from
+    ``default_rng(seed)`` before (stage s: draws 2s and 2s+1 of K each)."""
+    u = np.random.default_rng(seed).random((2 * (stage + 1), hypotheses))[2 * stage :]
+    u.flags.writeable = False
+    return u
+
+
+def _ransac_line(line: _Line, idx, d_c, strength, cfg, stage: int, tol_mm, min_score: int = 3,
+                 earliest: bool = False):
+    """Linear array: RANSAC over element pairs of the linearised model d² − a² = −2 a l + (l² + r²)
+    (``kernels.ransac_line``; ``earliest``: mapcal.acoustics.arrivals' earliest consistent arrival), then
+    Gauss-Newton on the consensus set. Returns θ = (l, r²) (A, 2), ok (A,) and the consensus set (A, nc)."""
+    u = _draws(cfg.seed, cfg.ransac_hypotheses, stage)
+    theta0, score, W = kernels.ransac_line(line.a[idx], np.asarray(d_c, float), np.asarray(strength, float), u,
+                                           min_score, cfg.min_range_mm, tol_mm, earliest, arrivals._MIN_SUPPORT,
+                                           arrivals._SUPPORT_FRACTION)
+    theta1, _, w1, ok1 = _irls(line, theta0, d_c, W.astype(float), cfg, True, 1, iterations=4, idx=idx)
     ok1 &= np.all(np.isfinite(theta1), axis=1)
-    ok = score[rows, best] >= min_score
-    return np.where(ok1[:, None], theta1, theta0), ok, W > 0
+    ok = score >= min_score
+    return np.where(ok1[:, None], theta1, theta0), ok, W
 
 
 def _ransac_circle(line: _Line, theta_line, elements, d_c, strength, tol_mm, n_cand: int = 8):
@@ -200,21 +189,23 @@ class _ArrayFit:
         return dict(theta=theta, cov=cov, w=wf, d=d, ok=ok3 & ok2, amp=amp_p, usable=us_p)
 
 
-def _linear_part(lin: _Channels, line: _Line, rf, t0, rng, cfg) -> dict:
-    """The linear array's stages for a chunk of acquisitions; a dict of per-acquisition arrays."""
+def _linear_part(lin: _Channels, line: _Line, rf, t0, stage: int, cfg) -> dict:
+    """The linear array's stages for a chunk of acquisitions; a dict of per-acquisition arrays. ``stage``: the
+    first of its three RANSAC stages (``_draws``)."""
     tol = cfg.consensus_samples * lin.c / lin.fs
     tol_fine = cfg.fine_consensus_samples * lin.c / lin.fs
     d_c, strength, noise, snr_c = lin.detect(rf, t0)
     # arrivals: hypotheses from each channel's strongest and earliest peak; the earliest consistent one is taken
-    theta_s, ok_s, inl_s = _ransac_line(line, lin.coarse_idx, d_c, strength, cfg, rng, tol, 2)
+    theta_s, ok_s, inl_s = _ransac_line(line, lin.coarse_idx, d_c, strength, cfg, stage, tol, 2)
     d_e, strength_e, no_moveout = lin.earliest
-    theta_e, ok_e, inl_e = _ransac_line(line, lin.coarse_idx, d_e, strength_e, cfg, rng, tol, 2, earliest=True)
+    theta_e, ok_e, inl_e = _ransac_line(line, lin.coarse_idx, d_e, strength_e, cfg, stage + 1, tol, 2,
+                                       earliest=True)
     choice = arrivals.choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, lin.coarse_idx, tol, d_e,
                              strength_e > 0)
     arrivals.look_back(choice, line, lin, cfg.min_range_mm, cfg.look_back)  # a weak direct wave before the taken one
     theta_c, ok_c = choice.theta, choice.ok
     all_el = np.arange(line.n)
-    fit = _ArrayFit(lin, line, line.predict, lambda d, w: _ransac_line(line, all_el, d, w, cfg, rng, tol_fine),
+    fit = _ArrayFit(lin, line, line.predict, lambda d, w: _ransac_line(line, all_el, d, w, cfg, stage + 2, tol_fine),
                     cfg, rf, t0, noise).run(theta_c, ok_c)
     theta, cov, wf, d2 = fit["theta"], fit["cov"], fit["w"], fit["d"]
     n_used = np.sum(wf > 0, axis=1)
@@ -232,14 +223,14 @@ def _linear_part(lin: _Channels, line: _Line, rf, t0, rng, cfg) -> dict:
                 ambiguous=choice.ambiguous)
 
 
-def _segment_chunk(lin: _Channels, line: _Line, rf, t0, rng, cfg, cvx: _Channels | None, rf2, elements2,
+def _segment_chunk(lin: _Channels, line: _Line, rf, t0, cfg, cvx: _Channels | None, rf2, elements2,
                    lin_full: _Channels | None = None, full_cfg=None):
     """All stages for a chunk of acquisitions; returns a dict of per-acquisition arrays. ``lin_full``: retry the
     linear array's acquisitions without an arrival with the coarse search on every element."""
-    out = _linear_part(lin, line, rf, t0, rng, cfg)
+    out = _linear_part(lin, line, rf, t0, 0, cfg)
     again = np.flatnonzero(~out["ok"] | out.pop("ambiguous"))  # arrivals: an under-supported earlier arrival too
     if lin_full is not None and again.size:
-        p2 = _linear_part(lin_full, line, rf[again], t0[again], rng, full_cfg)
+        p2 = _linear_part(lin_full, line, rf[again], t0[again], 3, full_cfg)
         p2.pop("ambiguous")
         take = again[p2["ok"]]
         for k in out:

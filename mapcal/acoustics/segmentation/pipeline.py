@@ -77,11 +77,10 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
     full_cfg = cfg.model_copy(update={"coarse_elements": line.n})
     retry = cfg.retry_all_elements and lin.coarse_idx.size < line.n
     lin_f = processors(full_cfg)[0] if retry else None
-    rng = np.random.default_rng(cfg.seed)
     parts = []
     for i0 in range(0, A, cfg.chunk):
         sl = slice(i0, min(A, i0 + cfg.chunk))  # a view, not a copy
-        parts.append(_segment_chunk(lin, line, rf[sl], t0[sl], rng, cfg, cvx, None if rf2 is None else rf2[sl], el2,
+        parts.append(_segment_chunk(lin, line, rf[sl], t0[sl], cfg, cvx, None if rf2 is None else rf2[sl], el2,
                                     lin_f, full_cfg))
     r = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return _assemble(line, r)
