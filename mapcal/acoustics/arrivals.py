@@ -28,7 +28,8 @@ _LOOK_BACK_MM = (1.5, 16.0)  # look-back: earlier ranges searched before the tak
 _LOOK_BACK_LATERAL_MM = 2.5  # look-back: lateral offsets searched (±, 0.5 mm steps)
 _LOOK_BACK_POWER = 3.5  # look-back: mean over the aperture of the best of 3 lags' power / noise (noise alone: 1.8)
 _LOOK_BACK_CLIP = 6.0  # ... each element's ratio clipped at this
-_NO_MOVEOUT_FRACTION = 0.7  # share of live coarse channels above threshold at one lag: no moveout
+_NO_MOVEOUT_FRACTION = 0.7  # share of live coarse channels above threshold at one lag: no moveout (the lags,
+# widened by two template lengths, are removed: mapcal.acoustics.segmentation.kernels.coarse_peaks)
 _MIN_SUPPORT = 3  # coarse elements an earlier arrival needs to be taken (else: retried on every element; the
 # earliest RANSAC hypothesis too: mapcal.acoustics.segmentation.kernels.ransac_line)
 _SUPPORT_FRACTION = 0.3  # ... and this share of the competing arrival's support (a 2x stronger echo reaches
@@ -47,40 +48,6 @@ def noise_power(pw: np.ndarray) -> np.ndarray:
     from mapcal.acoustics.segmentation import kernels  # noqa: PLC0415 (the segmentation package imports this module)
 
     return kernels.noise_power(np.ascontiguousarray(pw), 4)
-
-
-def no_moveout_mask(above: np.ndarray, live: np.ndarray, halfwidth: int) -> np.ndarray:
-    """(A, m) lags where an arrival sits at the same time on >= 70 % of the live channels (a point source within
-    the field of view never does: its moveout spreads the arrivals), widened by ``halfwidth`` lags."""
-    n_live = np.maximum(live.sum(axis=1), 1)
-    frac = above.sum(axis=1) / n_live[:, None]
-    flat = frac >= _NO_MOVEOUT_FRACTION
-    if halfwidth > 0 and flat.any():
-        c = np.concatenate([np.zeros((flat.shape[0], 1), int), np.cumsum(flat, axis=1)], axis=1)
-        m = flat.shape[1]
-        lo = np.clip(np.arange(m) - halfwidth, 0, m)
-        hi = np.clip(np.arange(m) + halfwidth + 1, 0, m)
-        flat = (c[:, hi] - c[:, lo]) > 0
-    return flat
-
-
-def earliest_peaks(pw: np.ndarray, above: np.ndarray, k_lo: int, k_hi: int, width: int):
-    """Per channel: the first local maximum of pw at or after the first lag in [k_lo, k_hi] where ``above``;
-    (k (A, nc) int, found (A, nc) bool). ``width``: lags searched after the crossing."""
-    A, nc, m = pw.shape
-    gate = np.zeros(m, bool)
-    gate[k_lo : k_hi + 1] = True
-    a = above & gate
-    found = a.any(axis=-1)
-    first = np.argmax(a, axis=-1)
-    offs = np.arange(width + 1)
-    ks = np.clip(first[..., None] + offs, 0, m - 1)
-    v = np.take_along_axis(pw, ks, -1)
-    nxt = np.take_along_axis(pw, np.clip(ks + 1, 0, m - 1), -1)
-    desc = (nxt < v) | (offs == width)
-    j = np.argmax(desc, axis=-1)
-    k = np.clip(first + j, 1, m - 2)
-    return k, found
 
 
 @dataclass

@@ -97,48 +97,21 @@ class _Channels:
             np.square(z.real, out=p)
             p += z.imag**2
         scale = (2.0 / self.dec) ** 2  # decimated |z|² -> fine-window |z|²
-        m = pw.shape[-1]
-        # range gate (a slice of decimated lags): distance = c (t0 + (lag + ref)/fs)
+        # range gate (decimated lags): distance = c (t0 + (lag + ref)/fs); the last template length of lags
+        # wraps around to the record's start (circular correlation: the feed-through would reappear there)
         lag_lo = ((cfg.min_range_mm / c - t0) * fs - tmpl.ref) / self.dec
         lag_hi = ((self.max_distance_mm / c - t0) * fs - tmpl.ref) / self.dec
-        k_lo = int(np.clip(np.ceil(lag_lo.min()), 1, m - 2))
-        k_hi = int(np.clip(np.floor(lag_hi.max()), k_lo, m - 2))
-        # arrivals: the last template length of lags wraps around to the record's start (circular correlation:
-        # the feed-through would reappear there)
-        k_hi = max(k_lo, min(k_hi, int(np.floor((self.S - tmpl.length) / self.dec)) - 1))
-        seg = pw[..., k_lo : k_hi + 1]
-        if np.ptp(t0) > 0:  # per-acquisition gates differ: mask the rest
-            kk_ = np.arange(k_lo, k_hi + 1)
-            g = (kk_ >= lag_lo[:, None]) & (kk_ <= lag_hi[:, None])
-            seg = np.where(g[:, None, :], seg, -1.0)
+        k_wrap = int(np.floor((self.S - tmpl.length) / self.dec)) - 1
         # arrivals: noise from the median power (robust to echoes and feed-through), no-moveout lags removed,
-        # the earliest peak per channel beside the strongest (mapcal.arrivals)
+        # the earliest peak per channel beside the strongest (mapcal.arrivals; kernels.coarse_peaks)
         noise = arrivals.noise_power(pw) * scale / self.band_fraction
         floor = 2 * tmpl.e2 * (1 / 12 if rf.dtype.kind in "iu" else 1e-24 * float(pw.max(initial=1e-30)) * scale)
         noise = np.maximum(noise, floor)  # at least the quantisation noise
         thr = 10 ** (cfg.detect_db / 10) * noise / scale
-        above = pw >= thr[:, None, None].astype(np.float32)
-        live = np.any(pw[..., ::8] > 0, axis=-1)
         w = int(np.ceil(2 * tmpl.length / self.dec)) + 1
-        flat = arrivals.no_moveout_mask(above, live, w)
-        no_moveout = flat[:, k_lo : k_hi + 1].any(axis=1)
-        if no_moveout.any():
-            pw = np.where(flat[:, None, :], np.float32(0.0), pw)
-            above &= ~flat[:, None, :]
-            seg = np.where(flat[:, None, k_lo : k_hi + 1], -1.0, seg)
-        k = np.argmax(seg, axis=-1) + k_lo  # (A, nc) strongest
-        k_e, found_e = arrivals.earliest_peaks(pw, above, k_lo, k_hi, w)
-
-        def refine(k):
-            kk = k[..., None]
-            y0, ym, yp = (np.take_along_axis(pw, kk + o, -1)[..., 0].astype(np.float64) for o in (0, -1, 1))
-            lm, l0, lp = (np.log(np.maximum(v, 1e-30)) for v in (ym, y0, yp))
-            den = lm - 2 * l0 + lp
-            frac = np.clip(np.where(den < 0, 0.5 * (lm - lp) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
-            return (k + frac) * self.dec, y0 * scale
-
-        lag, y0 = refine(k)
-        lag_e, y0_e = refine(k_e)
+        k, y0, k_e, y0_e, found_e, no_moveout = kernels.coarse_peaks(pw, thr, lag_lo, lag_hi, k_wrap, w,
+                                                                     arrivals._NO_MOVEOUT_FRACTION)
+        lag, y0, lag_e, y0_e = k * self.dec, y0 * scale, k_e * self.dec, y0_e * scale
         ratio = y0 / noise[:, None]
         pool = ratio >= 10 ** (cfg.detect_db / 10)
         ratio_e = y0_e / noise[:, None]

@@ -45,44 +45,15 @@ def _ransac_circle(line: _Line, theta_line, elements, d_c, strength, tol_mm, n_c
     """Second array given the linear array's (l, r): the source is on the circle s(ψ) about the linear axis.
     The sphere |s − e| = d of each of the ``n_cand`` strongest detections (strength (A, n) > 0) cuts the circle
     in ≤ 2 points (candidate ψ); the candidate with the largest consensus, refined by Gauss-Newton in ψ on its
-    inliers, gives the 3-D start (A, 3), ok (A,) and the consensus set (A, n)."""
+    inliers (``kernels.ransac_circle``), gives the 3-D start (A, 3), ok (A,) and the consensus set (A, n)."""
     A, n = d_c.shape
-    pool = strength > 0
-    l = theta_line[:, 0]
-    r = np.sqrt(np.maximum(theta_line[:, 1], 1e-12))
     kc = min(n_cand, n)
     top = np.argpartition(-strength, kc - 1, axis=1)[:, :kc] if kc < n else np.broadcast_to(np.arange(n), (A, n))
-    rel = elements - line.centre
-    el, e1, e2 = rel @ line.u, rel @ line.n1, rel @ line.n2
-    rho, alpha = np.hypot(e1, e2), np.arctan2(e2, e1)
-    dt = np.take_along_axis(d_c, top, 1)
-    K = ((l[:, None] - el[top]) ** 2 + r[:, None] ** 2 + rho[top] ** 2 - dt**2) / (
-        2 * r[:, None] * np.maximum(rho[top], 1e-9))
-    reach = np.take_along_axis(pool, top, 1) & (np.abs(K) <= 1.0 + tol_mm / np.maximum(r[:, None], 1e-9))
-    acs = np.arccos(np.clip(K, -1.0, 1.0))
-    psi = np.concatenate([alpha[top] + acs, alpha[top] - acs], axis=1)  # (A, 2 kc)
-    cand_ok = np.concatenate([reach, reach], axis=1)
-    pts = line.point(l[:, None], r[:, None], psi)  # (A, C, 3)
-    d2 = np.sum(pts**2, -1)[..., None] + np.sum(elements**2, -1) - 2 * pts @ elements.T
-    dd = np.sqrt(np.maximum(d2, 0.0))
-    inl = (np.abs(dd - d_c[:, None, :]) < tol_mm) & pool[:, None, :]
-    score = np.where(cand_ok, inl.sum(-1), -1)
-    best = np.argmax(score, axis=1)
-    rows = np.arange(A)
-    ps = psi[rows, best]
-    W = inl[rows, best]
-    for _ in range(4):  # Gauss-Newton in ψ on the consensus set
-        p3 = line.point(l, r, ps)
-        diff = p3[:, None, :] - elements[None]
-        d = np.sqrt(np.sum(diff**2, -1))
-        ds = r[:, None] * (-np.sin(ps)[:, None] * line.n1 + np.cos(ps)[:, None] * line.n2)
-        jac = (diff @ ds[..., None])[..., 0] / np.maximum(d, 1e-9)
-        res = np.where(W, d_c - d, 0.0)
-        num = np.sum(W * jac * res, axis=1)
-        den = np.sum(W * jac * jac, axis=1)
-        ps = ps + np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
-    ok = score[rows, best] >= 3
-    return line.point(l, r, ps), ok, W
+    r = np.sqrt(np.maximum(theta_line[:, 1], 1e-12))
+    s, score, W = kernels.ransac_circle(line.frame, np.ascontiguousarray(theta_line[:, 0]), r,
+                                        np.ascontiguousarray(elements, dtype=float), np.asarray(d_c, float),
+                                        strength > 0, np.ascontiguousarray(top), tol_mm)
+    return s, score >= 3, W
 
 
 def _consistent(theta, theta_ref, cov_ref, n_sigmas: float) -> np.ndarray:

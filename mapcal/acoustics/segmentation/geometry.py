@@ -29,6 +29,7 @@ class _Line:
         self.a = (e - self.centre) @ u
         self.n = e.shape[0]
         self.E = np.ascontiguousarray(self.a[:, None])  # the compiled fit's element table (n, 1)
+        self.frame = np.stack([self.centre, u, n1, self.n2])  # (4, 3) for the compiled kernels
 
     def predict(self, theta: np.ndarray, idx=None) -> np.ndarray:
         a = self.a if idx is None else self.a[idx]

@@ -426,3 +426,183 @@ def noise_power(pw, stride):
         if n_live:
             out[a] = np.median(med[:n_live])
     return out
+
+
+@njit(**_JIT)
+def _refine_log(pw, a, c, k):
+    """Sub-lag peak of pw[a, c] at lag k: parabola through log(pw) at k−1, k, k+1 (offset clipped to ±0.5);
+    (k + offset, pw at k) in float64."""
+    y0 = np.float64(pw[a, c, k])
+    lm = np.log(max(np.float64(pw[a, c, k - 1]), 1e-30))
+    l0 = np.log(max(y0, 1e-30))
+    lp = np.log(max(np.float64(pw[a, c, k + 1]), 1e-30))
+    den = lm - 2 * l0 + lp
+    frac = min(max(0.5 * (lm - lp) / den, -0.5), 0.5) if den < 0 else 0.0
+    return k + frac, y0
+
+
+@njit(**_JIT)
+def coarse_peaks(pw, thr, lag_lo, lag_hi, k_wrap, width, no_moveout_fraction):
+    """Coarse arrivals of one array per acquisition, from the decimated matched-filter power pw (A, nc, m)
+    float32 and the detection threshold thr (A,) (same units).
+
+    Range gate: lags ceil(lag_lo[a]) .. floor(lag_hi[a]) (decimated template-start lags), within 1 .. m−2 and
+    before ``k_wrap`` (circular correlation wraps the record's start there). No moveout (mapcal.acoustics.arrivals):
+    lags where ≥ ``no_moveout_fraction`` of the live channels are above thr, widened by ``width`` lags; when one
+    lies in the gate, pw is zeroed there (in place) and those lags are skipped. Per channel: the strongest lag in
+    the gate and the earliest peak (first local maximum, within ``width`` lags, after the first lag above thr),
+    each refined by a log-parabola. Returns (lag_s, y_s, lag_e, y_e, found_e) (A, nc) (lags in decimated samples,
+    y = pw at the peak) and no_moveout (A,)."""
+    A, nc, m = pw.shape
+    lag_s = np.zeros((A, nc))
+    y_s = np.zeros((A, nc))
+    lag_e = np.zeros((A, nc))
+    y_e = np.zeros((A, nc))
+    found_e = np.zeros((A, nc), np.bool_)
+    no_moveout = np.zeros(A, np.bool_)
+    cnt = np.zeros(m, np.int64)
+    flat0 = np.zeros(m, np.bool_)
+    flat = np.zeros(m, np.bool_)
+    for a in range(A):
+        k_lo = min(max(int(np.ceil(lag_lo[a])), 1), m - 2)
+        k_hi = min(max(int(np.floor(lag_hi[a])), k_lo), m - 2)
+        k_hi = max(k_lo, min(k_hi, k_wrap))
+        t = np.float32(thr[a])
+        n_live = 0
+        cnt[:] = 0
+        for c in range(nc):
+            live = False
+            for k in range(0, m, 8):
+                if pw[a, c, k] > 0:
+                    live = True
+                    break
+            n_live += live
+            for k in range(m):
+                if pw[a, c, k] >= t:
+                    cnt[k] += 1
+        any_flat = False
+        for k in range(m):
+            flat0[k] = cnt[k] / max(n_live, 1) >= no_moveout_fraction
+            any_flat = any_flat or flat0[k]
+        for k in range(m):
+            f = flat0[k]
+            if width > 0 and any_flat and not f:
+                for q in range(max(0, k - width), min(m, k + width + 1)):
+                    if flat0[q]:
+                        f = True
+                        break
+            flat[k] = f
+        nm = False
+        for k in range(k_lo, k_hi + 1):
+            nm = nm or flat[k]
+        no_moveout[a] = nm
+        if nm:
+            for c in range(nc):
+                for k in range(m):
+                    if flat[k]:
+                        pw[a, c, k] = 0.0
+        for c in range(nc):
+            ks, best = k_lo, np.float32(-2.0)
+            first = -1
+            for k in range(k_lo, k_hi + 1):
+                v = np.float32(-1.0) if (nm and flat[k]) else pw[a, c, k]
+                if v > best:
+                    ks, best = k, v
+                if first < 0 and pw[a, c, k] >= t:
+                    first = k
+            lag_s[a, c], y_s[a, c] = _refine_log(pw, a, c, ks)
+            found_e[a, c] = first >= 0
+            f0 = max(first, 0)
+            j = width
+            for o in range(width):
+                kk = min(f0 + o, m - 1)
+                if pw[a, c, min(kk + 1, m - 1)] < pw[a, c, kk]:
+                    j = o
+                    break
+            ke = min(max(f0 + j, 1), m - 2)
+            lag_e[a, c], y_e[a, c] = _refine_log(pw, a, c, ke)
+    return lag_s, y_s, lag_e, y_e, found_e, no_moveout
+
+
+@njit(**_JIT)
+def _circle_point(frame, l, r, psi, out):
+    """out (3,) = c + l·u + r·(cos ψ·n1 + sin ψ·n2), frame (4, 3) = (c, u, n1, n2) of the linear array's axis."""
+    cs, sn = np.cos(psi), np.sin(psi)
+    for q in range(3):
+        out[q] = frame[0, q] + l * frame[1, q] + r * (cs * frame[2, q] + sn * frame[3, q])
+
+
+@njit(**_JIT)
+def ransac_circle(frame, l, r, elements, d_c, pool, top, tol_mm):
+    """Second array's start on the circle of solutions of the linear array's (l, r) (A,) mm: the sphere
+    |s − e| = d of each candidate element top (A, kc) cuts the circle s(ψ) in ≤ 2 points; the point with the
+    most inliers (|d_pred − d| < tol_mm among the detections ``pool`` (A, n)), refined by 4 Gauss-Newton steps in
+    ψ on them. frame (4, 3) = (c, u, n1, n2); elements (n, 3) mm; d_c (A, n) mm. Returns s (A, 3), best score
+    (A,) (-1: no candidate) and the inliers (A, n)."""
+    A, n = d_c.shape
+    kc = top.shape[1]
+    s_out = np.zeros((A, 3))
+    score_out = np.full(A, -1)
+    inl_out = np.zeros((A, n), np.bool_)
+    el = np.empty(n)
+    rho = np.empty(n)
+    alpha = np.empty(n)
+    e2n = np.empty(n)
+    for i in range(n):
+        rel = elements[i] - frame[0]
+        el[i] = np.sum(rel * frame[1])
+        a1, a2 = np.sum(rel * frame[2]), np.sum(rel * frame[3])
+        rho[i] = np.hypot(a1, a2)
+        alpha[i] = np.arctan2(a2, a1)
+        e2n[i] = np.sum(elements[i] ** 2)
+    psi = np.empty(2 * kc)
+    cand = np.empty(2 * kc, np.bool_)
+    p = np.empty(3)
+    ds = np.empty(3)
+    for a in range(A):
+        la, ra = l[a], r[a]
+        for j in range(kc):
+            t = top[a, j]
+            K = ((la - el[t]) ** 2 + ra**2 + rho[t] ** 2 - d_c[a, t] ** 2) / (2 * ra * max(rho[t], 1e-9))
+            cand[j] = cand[kc + j] = pool[a, t] and abs(K) <= 1.0 + tol_mm / max(ra, 1e-9)
+            acs = np.arccos(min(max(K, -1.0), 1.0))
+            psi[j] = alpha[t] + acs
+            psi[kc + j] = alpha[t] - acs
+        best, best_score = 0, -1
+        for j in range(2 * kc):
+            _circle_point(frame, la, ra, psi[j], p)
+            p2 = np.sum(p * p)
+            cnt = 0
+            for i in range(n):
+                if pool[a, i]:
+                    d2 = p2 + e2n[i] - 2 * np.sum(p * elements[i])
+                    if abs(np.sqrt(max(d2, 0.0)) - d_c[a, i]) < tol_mm:
+                        cnt += 1
+            sc = cnt if cand[j] else -1
+            if sc > best_score:
+                best, best_score = j, sc
+        _circle_point(frame, la, ra, psi[best], p)
+        p2 = np.sum(p * p)
+        for i in range(n):
+            if pool[a, i]:
+                d2 = p2 + e2n[i] - 2 * np.sum(p * elements[i])
+                inl_out[a, i] = abs(np.sqrt(max(d2, 0.0)) - d_c[a, i]) < tol_mm
+        ps = psi[best]
+        for _ in range(4):  # Gauss-Newton in ψ on the consensus set
+            _circle_point(frame, la, ra, ps, p)
+            for q in range(3):
+                ds[q] = ra * (-np.sin(ps) * frame[2, q] + np.cos(ps) * frame[3, q])
+            num, den = 0.0, 0.0
+            for i in range(n):
+                if inl_out[a, i]:
+                    diff = p - elements[i]
+                    d = np.sqrt(np.sum(diff * diff))
+                    jac = np.sum(diff * ds) / max(d, 1e-9)
+                    num += jac * (d_c[a, i] - d)
+                    den += jac * jac
+            if den > 0:
+                ps += num / den
+        _circle_point(frame, la, ra, ps, p)
+        s_out[a] = p
+        score_out[a] = best_score
+    return s_out, score_out, inl_out
