@@ -162,28 +162,18 @@ class _Channels:
     def pick_phase(self, z, kp, inside, flip: bool):
         """Per element: template-start lag from the carrier phase at the lag nearest the reference kp (the fitted
         arrival), with an inverted pulse (phase + π) allowed when nearer if ``flip``; amplitude; usable."""
-        tmpl, N = self.tmpl, self.N
-        kn = np.rint(np.clip(kp, 0, N - tmpl.length)).astype(np.int64)
-        zn = _gather(z, kn[..., None])[..., 0]
-        ph = np.angle(zn)
-        delta = tmpl.delay_from_phase(ph)
-        if flip:  # an inverted pulse (a directivity side lobe): take it when nearer kp
-            delta_n = tmpl.delay_from_phase(ph - np.pi)
-            delta = np.where(np.abs(kn - delta_n - kp) < np.abs(kn - delta - kp), delta_n, delta)
-        lag = kn - delta
-        amp = np.abs(zn) / (tmpl.e2 * tmpl.mag_at(delta))
+        tmpl = self.tmpl
+        lag, amp = kernels.pick_phase(z, np.asarray(kp, float), self.N - tmpl.length, flip, tmpl.tab_phase,
+                                      tmpl.tab_delta, tmpl.tab_mag)
+        amp = amp / tmpl.e2
         return lag, amp, inside & (amp > 0)
 
     def weights(self, amp, noise, usable, min_snr_db: float, phase: bool):
         """1/σ_d² (mm⁻²) per element from its amplitude and the noise (CRLB of the phase or of the envelope
         delay), 0 below ``min_snr_db`` (matched-filter output SNR A·sqrt(Σh²)/σ)."""
         tmpl = self.tmpl
-        sig2 = noise[:, None] / (2 * tmpl.e2)  # per-sample noise variance
-        d2 = tmpl.d2 if phase else tmpl.d2_env
-        var_d = sig2 / np.maximum(np.square(amp, dtype=float) * d2, 1e-300) * (self.c / self.fs) ** 2
-        snr_mf = amp * np.sqrt(tmpl.e2 / sig2)
-        keep = usable & (snr_mf >= 10 ** (min_snr_db / 20))
-        return np.where(keep, 1.0 / np.where(keep, var_d, 1.0), 0.0)
+        return kernels.weights(amp, noise, usable, tmpl.e2, tmpl.d2 if phase else tmpl.d2_env, self.c / self.fs,
+                               10 ** (min_snr_db / 20))
 
     def summary(self, amp, usable, noise):
         """Array amplitude (RMS over elements, noise-debiased), strongest channel's SNR (dB), noise σ."""

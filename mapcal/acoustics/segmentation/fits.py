@@ -12,7 +12,7 @@ from mapcal.acoustics import arrivals
 from . import kernels
 from .channels import _Channels
 from .geometry import _Line, _Points
-from .robust import _inverse, _irls, _main_cluster
+from .robust import _irls, _main_cluster
 
 
 @functools.lru_cache(maxsize=16)
@@ -58,20 +58,13 @@ def _ransac_circle(line: _Line, theta_line, elements, d_c, strength, tol_mm, n_c
 
 def _consistent(theta, theta_ref, cov_ref, n_sigmas: float) -> np.ndarray:
     """(A,) whether θ lies within n_sigmas (Mahalanobis) of θ_ref under cov_ref."""
-    diff = theta - theta_ref
-    inv, good = _inverse(cov_ref)
-    m2 = np.einsum("ai,aij,aj->a", diff, np.where(good[:, None, None], inv, 0.0), diff)
-    return good & np.isfinite(m2) & (m2 <= n_sigmas**2)
+    m2 = kernels.mahalanobis2(np.asarray(theta - theta_ref, float), np.ascontiguousarray(cov_ref, dtype=float))
+    return np.isfinite(m2) & (m2 <= n_sigmas**2)
 
 
 def _span(w: np.ndarray, margin: int) -> np.ndarray:
     """(A, n) mask of the element index range of w > 0, widened by ``margin`` on both sides."""
-    A, n = w.shape
-    has = w > 0
-    first = np.where(has.any(1), np.argmax(has, axis=1), n)
-    last = np.where(has.any(1), n - 1 - np.argmax(has[:, ::-1], axis=1), -1)
-    idx = np.arange(n)
-    return (idx >= (first - margin)[:, None]) & (idx <= (last + margin)[:, None])
+    return kernels.span(np.asarray(w, float), int(margin))
 
 
 class _ArrayFit:

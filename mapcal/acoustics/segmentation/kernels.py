@@ -606,3 +606,83 @@ def ransac_circle(frame, l, r, elements, d_c, pool, top, tol_mm):
         s_out[a] = p
         score_out[a] = best_score
     return s_out, score_out, inl_out
+
+
+@njit(**_JIT)
+def pick_phase(z, kp, k_max, flip, tab_phase, tab_delta, tab_mag):
+    """Carrier-phase delay at the lag kn nearest kp (A, n) (window samples, clipped to 0..k_max) of the analytic
+    matched-filter output z (A, n, N) complex64: δ with arg R(δ) = arg z (the template's phase table), the
+    inverted pulse (phase − π) taken where nearer kp if ``flip``. Returns the template-start lag kn − δ (A, n)
+    and |z| / |R(δ)| (A, n) (float64; the caller divides by Σh²)."""
+    A, n, N = z.shape
+    lag = np.zeros((A, n))
+    amp = np.zeros((A, n))
+    pi32 = np.float32(np.pi)
+    two_pi32 = np.float32(2 * np.pi)
+    lo, hi = tab_phase[0], tab_phase[-1]
+    for a in range(A):
+        for i in range(n):
+            x = kp[a, i]
+            if not np.isfinite(x):
+                continue
+            kn = int(np.rint(min(max(x, 0.0), k_max)))
+            zn = z[a, i, kn]
+            ph = np.float32(np.arctan2(zn.imag, zn.real))
+            w = (ph + pi32) % two_pi32 - pi32
+            delta = np.interp(min(max(np.float64(w), lo), hi), tab_phase, tab_delta)
+            if flip:  # an inverted pulse (a directivity side lobe): take it when nearer kp
+                w = (ph - pi32 + pi32) % two_pi32 - pi32
+                delta_n = np.interp(min(max(np.float64(w), lo), hi), tab_phase, tab_delta)
+                if abs(kn - delta_n - x) < abs(kn - delta - x):
+                    delta = delta_n
+            lag[a, i] = kn - delta
+            amp[a, i] = np.float64(np.abs(zn)) / np.interp(delta, tab_delta, tab_mag)
+    return lag, amp
+
+
+@njit(**_JIT)
+def weights(amp, noise, usable, e2, d2, mm_per_sample, min_snr):
+    """1/σ_d² (mm⁻²) per element (A, n) from its amplitude amp (A, n) and the noise power noise (A,) of |z|
+    (σ² = noise / 2Σh²): σ_d = σ / (amp·sqrt(d2)) samples (the delay CRLB, d2 = Σh'²); 0 where not usable or
+    the matched-filter SNR amp·sqrt(Σh²)/σ is below min_snr (linear)."""
+    A, n = amp.shape
+    w = np.zeros((A, n))
+    for a in range(A):
+        sig2 = noise[a] / (2 * e2)
+        for i in range(n):
+            x = np.float64(amp[a, i])
+            if usable[a, i] and x * np.sqrt(e2 / sig2) >= min_snr:
+                w[a, i] = 1.0 / (sig2 / max(x * x * d2, 1e-300) * mm_per_sample**2)
+    return w
+
+
+@njit(**_JIT)
+def span(w, margin):
+    """(A, n) mask of the element index range of w > 0, widened by ``margin`` on both sides (none: all False)."""
+    A, n = w.shape
+    out = np.zeros((A, n), np.bool_)
+    for a in range(A):
+        first, last = n, -1
+        for i in range(n):
+            if w[a, i] > 0:
+                first = min(first, i)
+                last = i
+        for i in range(max(0, first - margin), min(n, last + margin + 1)):
+            out[a, i] = True
+    return out
+
+
+@njit(**_JIT)
+def mahalanobis2(diff, cov):
+    """(A,) diffᵀ cov⁻¹ diff for diff (A, p) and cov (A, p, p) (Jacobi-scaled inverse); NaN where singular."""
+    A, p = diff.shape
+    out = np.full(A, np.nan)
+    for a in range(A):
+        inv, ok = inverse_small(cov[a], p)
+        if ok:
+            s = 0.0
+            for q in range(p):
+                for t in range(p):
+                    s += diff[a, q] * inv[q, t] * diff[a, t]
+            out[a] = s
+    return out

@@ -10,20 +10,6 @@ from mapcal.config import SegmentationConfig
 from . import kernels
 
 
-def _inverse(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched inverse with Jacobi scaling; (inv, ok), NaN where singular."""
-    m = M.shape[-1]
-    dg = np.abs(np.diagonal(M, axis1=-2, axis2=-1))
-    s = 1.0 / np.sqrt(np.where(dg > 0, dg, 1.0))
-    Mn = M * s[..., :, None] * s[..., None, :]
-    finite = np.all(np.isfinite(Mn), axis=(-2, -1))
-    Mn = np.where(finite[..., None, None], Mn, np.eye(m))
-    det = np.linalg.det(Mn)
-    ok = finite & np.all(dg > 0, axis=-1) & (np.abs(det) > 1e-14)
-    inv = np.linalg.inv(np.where(ok[..., None, None], Mn, np.eye(m))) * s[..., :, None] * s[..., None, :]
-    return np.where(ok[..., None, None], inv, np.nan), ok
-
-
 def _gather(x: np.ndarray, k: np.ndarray) -> np.ndarray:
     """x[a, i, k[a, i, j]] for x (A, n, N) and integer k (A, n, m) (flat indexing; faster than take_along_axis)."""
     A, n, N = x.shape
