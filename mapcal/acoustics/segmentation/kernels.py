@@ -17,22 +17,27 @@ _JIT = dict(cache=True, nogil=True, error_model="numpy")
 
 
 @njit(**_JIT)
-def _model(theta, E, k, p, jac):
-    """One element's predicted path d (mm) and, into ``jac`` (p,), ∂d/∂θ. p = 2: the line, E[k, 0] = element
-    coordinate a along the array, θ = (l, g = r²); p = 3: point elements E[k] (3,), θ = s."""
-    if p == 2:
-        da = theta[0] - E[k, 0]
-        d = np.sqrt(max(da * da + max(theta[1], 0.0), 1e-12))
-        jac[0] = da / d
-        jac[1] = 0.5 / d
+def _residuals(theta, E, el, dm, m, r, J):
+    """Residuals r[j] = dm[j] − d_j and ∂d_j/∂θ into J[j] (j < m) of the elements el (m,): p = 2: the line,
+    E[k, 0] = element coordinate a along the array, θ = (l, g = r²), d = sqrt((a − l)² + g); p = 3: point
+    elements E[k] (3,), θ = s, d = |s − e|. d is clamped at 1e-6 mm."""
+    if theta.shape[0] == 2:
+        l, g = theta[0], max(theta[1], 0.0)
+        for j in range(m):
+            da = l - E[el[j], 0]
+            d = np.sqrt(max(da * da + g, 1e-12))
+            r[j] = dm[j] - d
+            J[j, 0] = da / d
+            J[j, 1] = 0.5 / d
     else:
-        s2 = 0.0
-        for q in range(3):
-            s2 += (theta[q] - E[k, q]) ** 2
-        d = np.sqrt(max(s2, 1e-12))
-        for q in range(3):
-            jac[q] = (theta[q] - E[k, q]) / d
-    return d
+        for j in range(m):
+            k = el[j]
+            x, y, z = theta[0] - E[k, 0], theta[1] - E[k, 1], theta[2] - E[k, 2]
+            d = np.sqrt(max(x * x + y * y + z * z, 1e-12))
+            r[j] = dm[j] - d
+            J[j, 0] = x / d
+            J[j, 1] = y / d
+            J[j, 2] = z / d
 
 
 @njit(**_JIT)
@@ -142,7 +147,7 @@ def _median_sorted(v, m):
 
 @njit(**_JIT)
 def irls(theta0, d_meas, w_model, E, idx, iterations, huber_k, reject_sigmas, fixed_scale, g_index):
-    """Robust Gauss-Newton of d_i = model(θ, element idx[i]) per acquisition (``_model``): Huber weights (scale
+    """Robust Gauss-Newton of d_i = model(θ, element idx[i]) per acquisition (``_residuals``): Huber weights (scale
     1.4826·median|u|, at least 1, re-estimated at the first and the first rejection iteration unless
     ``fixed_scale``), then rejection of |u| > ``reject_sigmas`` in the last two iterations; u = residual·sqrt(w).
 
@@ -157,19 +162,20 @@ def irls(theta0, d_meas, w_model, E, idx, iterations, huber_k, reject_sigmas, fi
     w_out = np.zeros((A, n))
     ok_out = np.zeros(A, np.bool_)
     cols = np.empty(n, np.int64)
+    el = np.empty(n, np.int64)
     dm = np.empty(n)
     wm = np.empty(n)
     sq = np.empty(n)
     r = np.empty(n)
     w = np.empty(n)
     J = np.empty((n, p))
-    jac = np.empty(p)
     au = np.empty(n)
     for a in range(A):
         m = 0
         for i in range(n):
             if w_model[a, i] > 0:
                 cols[m] = i
+                el[m] = idx[i]
                 dm[m] = d_meas[a, i]
                 wm[m] = w_model[a, i]
                 sq[m] = np.sqrt(w_model[a, i])  # 1/σ
@@ -178,11 +184,7 @@ def irls(theta0, d_meas, w_model, E, idx, iterations, huber_k, reject_sigmas, fi
         ok = True
         scale = 1.0
         for it in range(iterations + 1):
-            for j in range(m):
-                d = _model(theta, E, idx[cols[j]], p, jac)
-                r[j] = dm[j] - d
-                for q in range(p):
-                    J[j, q] = jac[q]
+            _residuals(theta, E, el, dm, m, r, J)
             if not fixed_scale and (it == 0 or it == n_huber):
                 if m > 0:
                     for j in range(m):
