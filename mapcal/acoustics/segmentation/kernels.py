@@ -611,6 +611,25 @@ def ransac_circle(frame, l, r, elements, d_c, pool, top, tol_mm):
 
 
 @njit(**_JIT)
+def _interp(x, xp, fp):
+    """np.interp(x, xp, fp) for a scalar x and increasing xp (end values outside), by bisection."""
+    n = xp.shape[0]
+    if x <= xp[0]:
+        return fp[0]
+    if x >= xp[n - 1]:
+        return fp[n - 1]
+    lo, hi = 0, n - 1
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if xp[mid] <= x:
+            lo = mid
+        else:
+            hi = mid
+    t = (x - xp[lo]) / (xp[hi] - xp[lo])
+    return fp[lo] + t * (fp[hi] - fp[lo])
+
+
+@njit(**_JIT)
 def pick_phase(z, kp, k_max, flip, tab_phase, tab_delta, tab_mag):
     """Carrier-phase delay at the lag kn nearest kp (A, n) (window samples, clipped to 0..k_max) of the analytic
     matched-filter output z (A, n, N) complex64: δ with arg R(δ) = arg z (the template's phase table), the
@@ -631,14 +650,14 @@ def pick_phase(z, kp, k_max, flip, tab_phase, tab_delta, tab_mag):
             zn = z[a, i, kn]
             ph = np.float32(np.arctan2(zn.imag, zn.real))
             w = (ph + pi32) % two_pi32 - pi32
-            delta = np.interp(min(max(np.float64(w), lo), hi), tab_phase, tab_delta)
+            delta = _interp(min(max(np.float64(w), lo), hi), tab_phase, tab_delta)
             if flip:  # an inverted pulse (a directivity side lobe): take it when nearer kp
                 w = (ph - pi32 + pi32) % two_pi32 - pi32
-                delta_n = np.interp(min(max(np.float64(w), lo), hi), tab_phase, tab_delta)
+                delta_n = _interp(min(max(np.float64(w), lo), hi), tab_phase, tab_delta)
                 if abs(kn - delta_n - x) < abs(kn - delta - x):
                     delta = delta_n
             lag[a, i] = kn - delta
-            amp[a, i] = np.float64(np.abs(zn)) / np.interp(delta, tab_delta, tab_mag)
+            amp[a, i] = np.float64(np.abs(zn)) / _interp(delta, tab_delta, tab_mag)
     return lag, amp
 
 
