@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Mapping
 
 import numpy as np
@@ -14,6 +15,13 @@ from .fits import _segment_chunk
 from .geometry import _Line
 from .results import ArrayArrivals, SegmentationResult
 from .template import _template
+
+
+@functools.lru_cache(maxsize=8)
+def _line(elements_bytes: bytes) -> _Line:
+    """The linear array's axis from its element centres (n, 3) mm as bytes (cached: a run segments every
+    acquisition with the same probe). Read-only by convention."""
+    return _Line(np.frombuffer(elements_bytes, dtype=float).reshape(-1, 3))
 
 
 def _get(cd, key):
@@ -56,7 +64,7 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
     pulse = _get(channel_data, "pulse")
     tmpl = _template(None if pulse is None else np.asarray(pulse, float).tobytes(), None if f0 is None else float(f0),
                      fs, cfg.fractional_bandwidth)
-    line = _Line(np.asarray(_get(channel_data, "elements_mm"), float))
+    line = _line(np.ascontiguousarray(_get(channel_data, "elements_mm"), dtype=float).tobytes())
     half = float(np.max(np.abs(line.a)))
     rf2 = _get(channel_data, "rf2") if cfg.biplane else None
     el2 = None if rf2 is None else np.asarray(_get(channel_data, "elements2_mm"), float)
