@@ -68,6 +68,7 @@ class _Channels:
                  cfg: SegmentationConfig, max_distance_mm: float, n_coarse: int):
         self.tmpl, self.fs, self.S, self.c, self.cfg = tmpl, fs, n_samples, c_mm_s, cfg
         self.max_distance_mm = max_distance_mm
+        self.geom = np.array([c_mm_s, fs, tmpl.ref, tmpl.length], float)  # for the compiled picks
         self.coarse_idx, self.band, self.band_fraction, self.H_band, self.dec, self.N, self.H_fine = _filters(
             tmpl, n_el, n_samples, cfg.gate_samples, n_coarse)
 
@@ -151,29 +152,23 @@ class _Channels:
         inside = finite & (kp >= 1) & (kp <= N - tmpl.length - 1)
         return z, env, s0, kp, inside
 
-    def pick_envelope(self, env, kp, inside, gate: float):
-        """Per element: template-start lag (window samples) at the envelope maximum within ±gate of kp, refined by
-        a parabola through log|z|² (exact for a Gaussian envelope); amplitude (input units); usable (bool)."""
-        lag, peak, found = kernels.pick_envelope(env, np.asarray(kp, float), inside, float(gate),
-                                                 self.N - self.tmpl.length - 1)
-        amp = peak / self.tmpl.e2
-        return lag, amp, inside & found & (amp > 0)
-
-    def pick_phase(self, z, kp, inside, flip: bool):
-        """Per element: template-start lag from the carrier phase at the lag nearest the reference kp (the fitted
-        arrival), with an inverted pulse (phase + π) allowed when nearer if ``flip``; amplitude; usable."""
+    def pick_envelope(self, env, s0, t0, d_pred, inside, gate: float, noise, min_snr_db: float, ok):
+        """Per element: the envelope maximum within ±gate samples of the predicted path d_pred (A, n) mm (windows
+        ``env`` from ``windows`` starting at s0), refined by a parabola through log|z|² (exact for a Gaussian
+        envelope). Returns the one-way path (A, n) mm, amplitude (input units), usable, and the weight 1/σ_d²
+        (mm⁻², envelope-delay CRLB; 0 below ``min_snr_db`` matched-filter SNR or where ok (A,) is False)."""
         tmpl = self.tmpl
-        lag, amp = kernels.pick_phase(z, np.asarray(kp, float), self.N - tmpl.length, flip, tmpl.tab_phase,
-                                      tmpl.tab_delta, tmpl.tab_mag)
-        amp = amp / tmpl.e2
-        return lag, amp, inside & (amp > 0)
+        return kernels.envelope_picks(env, s0, t0, np.asarray(d_pred, float), inside, ok, float(gate), self.geom,
+                                      noise, tmpl.e2, tmpl.d2_env, 10 ** (min_snr_db / 20))
 
-    def weights(self, amp, noise, usable, min_snr_db: float, phase: bool):
-        """1/σ_d² (mm⁻²) per element from its amplitude and the noise (CRLB of the phase or of the envelope
-        delay), 0 below ``min_snr_db`` (matched-filter output SNR A·sqrt(Σh²)/σ)."""
+    def pick_phase(self, z, s0, t0, d_pred, inside, flip: bool, noise, min_snr_db: float, ok):
+        """Per element: the path from the carrier phase at the lag nearest the predicted path d_pred (A, n) mm (the
+        fitted arrival), an inverted pulse (phase + π) allowed when nearer if ``flip``; amplitude, usable and
+        weight as ``pick_envelope`` (phase-delay CRLB)."""
         tmpl = self.tmpl
-        return kernels.weights(amp, noise, usable, tmpl.e2, tmpl.d2 if phase else tmpl.d2_env, self.c / self.fs,
-                               10 ** (min_snr_db / 20))
+        return kernels.phase_picks(z, s0, t0, np.asarray(d_pred, float), inside, ok, flip, self.geom,
+                                   tmpl.tab_phase, tmpl.tab_delta, tmpl.tab_mag, noise, tmpl.e2, tmpl.d2,
+                                   10 ** (min_snr_db / 20))
 
     def summary(self, amp, usable, noise):
         """Array amplitude (RMS over elements, noise-debiased), strongest channel's SNR (dB), noise σ."""

@@ -91,10 +91,9 @@ class _ArrayFit:
         ch, cfg, t0, noise = self.ch, self.cfg, self.t0, self.noise
         n = self.rf.shape[1]
         # 1. wide gate around the coarse prediction: envelope maxima, RANSAC on all picks, robust fit
-        z, env, s0, kp, inside = ch.windows(self.rf, t0, self.predict(theta0))
-        lag, amp, usable = ch.pick_envelope(env, kp, inside, cfg.gate_samples)
-        w = ch.weights(amp, noise, usable, cfg.element_snr_db, False) * ok0[:, None]
-        d = ch.distance(s0 + lag, t0)
+        d0 = self.predict(theta0)
+        z, env, s0, kp, inside = ch.windows(self.rf, t0, d0)
+        d, amp, usable, w = ch.pick_envelope(env, s0, t0, d0, inside, cfg.gate_samples, noise, cfg.element_snr_db, ok0)
         theta_r, ok_r, inl = self.ransac(d, w)
         w = w * _main_cluster(w * inl, cfg.aperture_gap)
         theta1, _, w1, ok1 = self._fit(theta_r, d, w)
@@ -105,17 +104,13 @@ class _ArrayFit:
         if np.any(moved):
             z2, env2, s02, _, ins2 = ch.windows(self.rf[moved], t0[moved], self.predict(theta1[moved]))
             z[moved], env[moved], s0[moved], inside[moved] = z2, env2, s02, ins2
-            kp1 = self._kp(theta1, s0)
         # 3. narrow gate around the fit: envelope picks of weaker elements too, robust refit (twice: the
         #    aperture grows as the fit improves)
         theta2, w2, ok2 = theta1, w1, ok1
         for _ in range(2):
-            kp1 = self._kp(theta2, s0)
-            in1 = inside & (kp1 >= 1) & (kp1 <= ch.N - ch.tmpl.length - 1)
-            lag, amp, usable = ch.pick_envelope(env, kp1, in1, cfg.narrow_gate_samples)
-            w = ch.weights(amp, noise, usable, cfg.narrow_snr_db, False) * ok1[:, None]
+            d_env, amp, usable, w = ch.pick_envelope(env, s0, t0, self.predict(theta2), inside,
+                                                     cfg.narrow_gate_samples, noise, cfg.narrow_snr_db, ok1)
             w = w * _main_cluster(w * _span(w2, cfg.aperture_grow), cfg.aperture_gap)
-            d_env = ch.distance(s0 + lag, t0)
             theta2, cov2, w2, ok2 = self._fit(theta2, d_env, w, iterations=min(cfg.iterations, 3))
             ok2 &= ok1
         # 4. phase passes: every element read at the fitted arrival (carrier phase), refit. The first pass reads
@@ -135,13 +130,11 @@ class _ArrayFit:
             sd_k = np.sqrt(np.maximum(np.einsum("anp,apq,anq->an", J, np.nan_to_num(cov2), J), 0)) * ch.fs / ch.c
             pin = np.all(np.where(core, sd_k, 0.0) <= cfg.phase_pin_periods / ch.tmpl.f_bar, axis=1)
             for i in range(cfg.phase_passes):
-                kp3 = self._kp(theta, s0)
-                in3 = inside & (kp3 >= 1) & (kp3 <= ch.N - ch.tmpl.length - 1)
                 first = i == 0 and cfg.phase_passes > 1
-                lag_p, amp_p, us_p = ch.pick_phase(z, kp3, in3, cfg.polarity_flip and not first)
-                w3 = ch.weights(amp_p, noise, us_p, cfg.phase_snr_db, True) * (core if first else span)
-                w3 = w3 * _main_cluster(w3, cfg.aperture_gap) * ok2[:, None]
-                d = ch.distance(s0 + lag_p, t0)
+                d, amp_p, us_p, w3 = ch.pick_phase(z, s0, t0, self.predict(theta), inside,
+                                                   cfg.polarity_flip and not first, noise, cfg.phase_snr_db, ok2)
+                w3 = w3 * (core if first else span)
+                w3 = w3 * _main_cluster(w3, cfg.aperture_gap)
                 theta, cov, wf, ok3 = self._fit(theta, d, w3, iterations=min(cfg.iterations, 3))
             # a phase fit that disagrees with the (unambiguous) envelope fit has slipped cycles: keep the latter
             env = ~_consistent(theta, theta2, cov2, cfg.consistency_sigmas) | ~ok3 | ~pin

@@ -368,48 +368,6 @@ def main_cluster(w, gap):
 
 
 @njit(**_JIT)
-def pick_envelope(env, kp, inside, gate, hi):
-    """Envelope maximum within ±gate of the predicted lag kp (A, n) (window samples) of env = |z|² (A, n, N)
-    float32, over lags 1..hi, refined by a parabola through log|z|² (float32 as the envelope). Returns the lag
-    (A, n) (kp where none, 0 where kp is not finite), peak |z| (A, n) float32 and whether a lag was in the gate."""
-    A, n, N = env.shape
-    g = int(np.floor(gate + 0.5))
-    lag = np.zeros((A, n))
-    peak = np.zeros((A, n), np.float32)
-    ok = np.zeros((A, n), np.bool_)
-    tiny = np.float32(1e-30)
-    half = np.float32(0.5)
-    for a in range(A):
-        for i in range(n):
-            x = kp[a, i]
-            if not np.isfinite(x):
-                continue
-            lag[a, i] = x
-            k0 = int(np.rint(x))
-            jb = -1
-            eb = np.float32(-1.0)
-            for o in range(-g, g + 1):
-                k = k0 + o
-                if k >= 1 and k <= hi and abs(k - x) <= gate + 0.5:
-                    e = env[a, i, min(max(k, 0), N - 1)]
-                    if jb < 0 or e > eb:
-                        jb, eb = k, e
-            if jb < 0:
-                continue
-            em = env[a, i, min(max(jb - 1, 0), N - 1)]
-            ep = env[a, i, min(max(jb + 1, 0), N - 1)]
-            lm, l0, lp = np.log(max(em, tiny)), np.log(max(eb, tiny)), np.log(max(ep, tiny))
-            den = lm - 2 * l0 + lp
-            frac = np.float32(0.0)
-            if den < 0:
-                frac = min(max(half * (lm - lp) / den, np.float32(-1.0)), np.float32(1.0))
-            peak[a, i] = np.exp(half * (l0 - np.float32(0.25) * (lm - lp) * frac))
-            lag[a, i] = jb + np.float64(frac)
-            ok[a, i] = True
-    return lag, peak, ok
-
-
-@njit(**_JIT)
 def noise_power(pw, stride):
     """(A,) noise power of |z|² (A, nc, m) float32: per channel the median over every ``stride``-th lag / ln 2
     (exact for complex Gaussian noise, robust to the few lags holding arrivals), median over the live channels
@@ -630,54 +588,6 @@ def _interp(x, xp, fp):
 
 
 @njit(**_JIT)
-def pick_phase(z, kp, k_max, flip, tab_phase, tab_delta, tab_mag):
-    """Carrier-phase delay at the lag kn nearest kp (A, n) (window samples, clipped to 0..k_max) of the analytic
-    matched-filter output z (A, n, N) complex64: δ with arg R(δ) = arg z (the template's phase table), the
-    inverted pulse (phase − π) taken where nearer kp if ``flip``. Returns the template-start lag kn − δ (A, n)
-    and |z| / |R(δ)| (A, n) (float64; the caller divides by Σh²)."""
-    A, n, N = z.shape
-    lag = np.zeros((A, n))
-    amp = np.zeros((A, n))
-    pi32 = np.float32(np.pi)
-    two_pi32 = np.float32(2 * np.pi)
-    lo, hi = tab_phase[0], tab_phase[-1]
-    for a in range(A):
-        for i in range(n):
-            x = kp[a, i]
-            if not np.isfinite(x):
-                continue
-            kn = int(np.rint(min(max(x, 0.0), k_max)))
-            zn = z[a, i, kn]
-            ph = np.float32(np.arctan2(zn.imag, zn.real))
-            w = (ph + pi32) % two_pi32 - pi32
-            delta = _interp(min(max(np.float64(w), lo), hi), tab_phase, tab_delta)
-            if flip:  # an inverted pulse (a directivity side lobe): take it when nearer kp
-                w = (ph - pi32 + pi32) % two_pi32 - pi32
-                delta_n = _interp(min(max(np.float64(w), lo), hi), tab_phase, tab_delta)
-                if abs(kn - delta_n - x) < abs(kn - delta - x):
-                    delta = delta_n
-            lag[a, i] = kn - delta
-            amp[a, i] = np.float64(np.abs(zn)) / _interp(delta, tab_delta, tab_mag)
-    return lag, amp
-
-
-@njit(**_JIT)
-def weights(amp, noise, usable, e2, d2, mm_per_sample, min_snr):
-    """1/σ_d² (mm⁻²) per element (A, n) from its amplitude amp (A, n) and the noise power noise (A,) of |z|
-    (σ² = noise / 2Σh²): σ_d = σ / (amp·sqrt(d2)) samples (the delay CRLB, d2 = Σh'²); 0 where not usable or
-    the matched-filter SNR amp·sqrt(Σh²)/σ is below min_snr (linear)."""
-    A, n = amp.shape
-    w = np.zeros((A, n))
-    for a in range(A):
-        sig2 = noise[a] / (2 * e2)
-        for i in range(n):
-            x = np.float64(amp[a, i])
-            if usable[a, i] and x * np.sqrt(e2 / sig2) >= min_snr:
-                w[a, i] = 1.0 / (sig2 / max(x * x * d2, 1e-300) * mm_per_sample**2)
-    return w
-
-
-@njit(**_JIT)
 def span(w, margin):
     """(A, n) mask of the element index range of w > 0, widened by ``margin`` on both sides (none: all False)."""
     A, n = w.shape
@@ -707,3 +617,115 @@ def mahalanobis2(diff, cov):
                     s += diff[a, q] * inv[q, t] * diff[a, t]
             out[a] = s
     return out
+
+
+@njit(**_JIT)
+def _window_lag(d_pred, t0, s0, c, fs, ref):
+    """Template-start lag (window samples) of a one-way path d_pred (mm) in a window starting at sample s0."""
+    return (d_pred / c - t0) * fs - ref - s0
+
+
+@njit(**_JIT)
+def _weight(amp, sig2, e2, d2, mm_per_sample, min_snr):
+    """1/σ_d² (mm⁻²) of an element of amplitude amp under per-sample noise variance sig2: σ_d = σ/(amp·sqrt(d2))
+    samples (the delay CRLB, d2 = Σh'²); 0 below the matched-filter SNR amp·sqrt(Σh²)/σ = min_snr (linear)."""
+    if amp * np.sqrt(e2 / sig2) >= min_snr:
+        return 1.0 / (sig2 / max(amp * amp * d2, 1e-300) * mm_per_sample**2)
+    return 0.0
+
+
+@njit(**_JIT)
+def envelope_picks(env, s0, t0, d_pred, inside, ok, gate, geom, noise, e2, d2, min_snr):
+    """Envelope picks of one array's elements around the predicted paths d_pred (A, n) mm.
+
+    env = |z|² (A, n, N) float32 on windows starting at samples s0 (A, n); per element the maximum within ±gate
+    of the predicted lag (lags 1 .. N − L − 1), refined by a parabola through log|z|² (float32 as the envelope).
+    geom = (c mm/s, fs Hz, template reference index, L template length); noise (A,) noise power of |z|;
+    e2 = Σh², d2 = Σh'² (envelope); min_snr linear; ok (A,) False: weights 0. Returns the one-way path (A, n) mm
+    (NaN where none), amplitude (A, n) (input units), usable (A, n) and the weight 1/σ_d² (A, n) mm⁻²."""
+    A, n, N = env.shape
+    c, fs, ref, L = geom[0], geom[1], geom[2], int(geom[3])
+    hi = N - L - 1
+    g = int(np.floor(gate + 0.5))
+    dist = np.full((A, n), np.nan)
+    amp = np.zeros((A, n))
+    usable = np.zeros((A, n), np.bool_)
+    w = np.zeros((A, n))
+    tiny = np.float32(1e-30)
+    half = np.float32(0.5)
+    for a in range(A):
+        sig2 = noise[a] / (2 * e2)
+        for i in range(n):
+            x = _window_lag(d_pred[a, i], t0[a], s0[a, i], c, fs, ref)
+            if not (inside[a, i] and np.isfinite(x) and x >= 1 and x <= hi):
+                continue
+            k0 = int(np.rint(x))
+            jb = -1
+            eb = np.float32(-1.0)
+            for o in range(-g, g + 1):
+                k = k0 + o
+                if k >= 1 and k <= hi and abs(k - x) <= gate + 0.5:
+                    e = env[a, i, k]
+                    if jb < 0 or e > eb:
+                        jb, eb = k, e
+            if jb < 0:
+                continue
+            lm, l0, lp = np.log(max(env[a, i, jb - 1], tiny)), np.log(max(eb, tiny)), np.log(max(env[a, i, jb + 1], tiny))
+            den = lm - 2 * l0 + lp
+            frac = np.float32(0.0)
+            if den < 0:
+                frac = min(max(half * (lm - lp) / den, np.float32(-1.0)), np.float32(1.0))
+            pk = np.float64(np.exp(half * (l0 - np.float32(0.25) * (lm - lp) * frac))) / e2
+            if not pk > 0:
+                continue
+            dist[a, i] = c * (t0[a] + ((s0[a, i] + (jb + np.float64(frac))) + ref) / fs)
+            amp[a, i] = pk
+            usable[a, i] = True
+            if ok[a]:
+                w[a, i] = _weight(pk, sig2, e2, d2, c / fs, min_snr)
+    return dist, amp, usable, w
+
+
+@njit(**_JIT)
+def phase_picks(z, s0, t0, d_pred, inside, ok, flip, geom, tab_phase, tab_delta, tab_mag, noise, e2, d2, min_snr):
+    """Carrier-phase picks of one array's elements at the predicted paths d_pred (A, n) mm.
+
+    z (A, n, N) complex64 analytic matched-filter output on windows starting at s0 (A, n); per element (predicted
+    lag within 1 .. N − L − 1) the lag kn nearest the prediction, δ with arg R(δ) = arg z[kn] (the template's
+    phase table tab_phase -> tab_delta), the inverted pulse (phase − π) taken where nearer if ``flip``; amplitude
+    |z| / (Σh²·|R(δ)|). geom, noise, e2, d2 (= Σh'², phase), min_snr, ok as ``envelope_picks``. Returns the
+    one-way path (A, n) mm (NaN where none), amplitude, usable, weight 1/σ_d² (A, n) mm⁻²."""
+    A, n, N = z.shape
+    c, fs, ref, L = geom[0], geom[1], geom[2], int(geom[3])
+    dist = np.full((A, n), np.nan)
+    amp = np.zeros((A, n))
+    usable = np.zeros((A, n), np.bool_)
+    w = np.zeros((A, n))
+    pi32 = np.float32(np.pi)
+    two_pi32 = np.float32(2 * np.pi)
+    lo, hi = tab_phase[0], tab_phase[-1]
+    for a in range(A):
+        sig2 = noise[a] / (2 * e2)
+        for i in range(n):
+            x = _window_lag(d_pred[a, i], t0[a], s0[a, i], c, fs, ref)
+            if not (inside[a, i] and np.isfinite(x) and x >= 1 and x <= N - L - 1):
+                continue
+            kn = int(np.rint(min(max(x, 0.0), N - L)))
+            zn = z[a, i, kn]
+            ph = np.float32(np.arctan2(zn.imag, zn.real))
+            u = (ph + pi32) % two_pi32 - pi32
+            delta = _interp(min(max(np.float64(u), lo), hi), tab_phase, tab_delta)
+            if flip:  # an inverted pulse (a directivity side lobe): take it when nearer the prediction
+                u = (ph - pi32 + pi32) % two_pi32 - pi32
+                delta_n = _interp(min(max(np.float64(u), lo), hi), tab_phase, tab_delta)
+                if abs(kn - delta_n - x) < abs(kn - delta - x):
+                    delta = delta_n
+            pk = np.float64(np.abs(zn)) / (e2 * _interp(delta, tab_delta, tab_mag))
+            if not pk > 0:
+                continue
+            dist[a, i] = c * (t0[a] + ((s0[a, i] + (kn - delta)) + ref) / fs)
+            amp[a, i] = pk
+            usable[a, i] = True
+            if ok[a]:
+                w[a, i] = _weight(pk, sig2, e2, d2, c / fs, min_snr)
+    return dist, amp, usable, w
