@@ -4,8 +4,9 @@ compiled code, so one acquisition costs what its share of a batch costs (issue 1
 batches).
 
 Shapes: A acquisitions, n elements (columns), p parameters (2: the linear array's θ = (l, r²), mm and mm²;
-3: a 3-D position s, mm). Distances mm. Compiled on first use and cached on disk (``cache=True``: numba's
-``__pycache__`` next to this file, or ``NUMBA_CACHE_DIR``); where that is not writable numba compiles in memory.
+3: a 3-D position s, mm). Distances mm. Compiled on first use and cached on disk (numba's ``cache=True``:
+``NUMBA_CACHE_DIR``, else ``__pycache__`` next to this file, else the user's cache directory); where none is
+writable each process compiles in memory.
 """
 
 from __future__ import annotations
@@ -13,10 +14,23 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-_JIT = dict(cache=True, nogil=True, error_model="numpy")
+_OPTS = dict(nogil=True, error_model="numpy")
 
 
-@njit(**_JIT)
+def _kernel(**opts):
+    """njit with the on-disk cache, or without it where numba finds no writable cache location (a read-only
+    install: then each process compiles on first use)."""
+
+    def wrap(f):
+        try:
+            return njit(cache=True, **_OPTS, **opts)(f)
+        except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+            return njit(cache=False, **_OPTS, **opts)(f)
+
+    return wrap
+
+
+@_kernel()
 def _residuals(theta, E, el, dm, m, r, J):
     """Residuals r[j] = dm[j] − d_j and ∂d_j/∂θ into J[j] (j < m) of the elements el (m,): p = 2: the line,
     E[k, 0] = element coordinate a along the array, θ = (l, g = r²), d = sqrt((a − l)² + g); p = 3: point
@@ -40,7 +54,7 @@ def _residuals(theta, E, el, dm, m, r, J):
             J[j, 2] = z / d
 
 
-@njit(**_JIT)
+@_kernel()
 def _lu_det(M, p):
     """In-place LU with partial pivoting of M (p, p); returns (det, perm)."""
     perm = np.arange(p)
@@ -66,7 +80,7 @@ def _lu_det(M, p):
     return det, perm
 
 
-@njit(**_JIT)
+@_kernel()
 def _lu_solve(LU, perm, b, p):
     """x with (P⁻¹ L U) x = b for the factors of ``_lu_det``."""
     x = np.empty(p)
@@ -82,7 +96,7 @@ def _lu_solve(LU, perm, b, p):
     return x
 
 
-@njit(**_JIT)
+@_kernel()
 def _scaled(M, p):
     """Jacobi scaling of M (p, p): (M / sqrt(|m_ii| |m_jj|), s, ok) with s = 1/sqrt|m_ii| (1 where m_ii = 0);
     ok False where M has a non-finite entry or a zero diagonal."""
@@ -100,7 +114,7 @@ def _scaled(M, p):
     return Mn, s, ok
 
 
-@njit(**_JIT)
+@_kernel()
 def solve_small(M, b, p, rcond):
     """x with M x = b (p ≤ 3) after Jacobi scaling; (x, ok), x = 0 where M is singular (|det| ≤ rcond scaled)."""
     Mn, s, ok = _scaled(M, p)
@@ -119,7 +133,7 @@ def solve_small(M, b, p, rcond):
     return x, True
 
 
-@njit(**_JIT)
+@_kernel()
 def inverse_small(M, p):
     """M⁻¹ (p ≤ 3) after Jacobi scaling; (inv, ok), NaN where singular (scaled |det| ≤ 1e-14)."""
     Mn, s, ok = _scaled(M, p)
@@ -139,13 +153,13 @@ def inverse_small(M, p):
     return inv, True
 
 
-@njit(**_JIT)
+@_kernel()
 def _median_sorted(v, m):
     """Median of the first m entries of the sorted v (mean of the two middle ones)."""
     return 0.5 * (v[(m - 1) // 2] + v[m // 2])
 
 
-@njit(**_JIT)
+@_kernel()
 def irls(theta0, d_meas, w_model, E, idx, iterations, huber_k, reject_sigmas, fixed_scale, g_index):
     """Robust Gauss-Newton of d_i = model(θ, element idx[i]) per acquisition (``_residuals``): Huber weights (scale
     1.4826·median|u|, at least 1, re-estimated at the first and the first rejection iteration unless
@@ -241,7 +255,7 @@ def irls(theta0, d_meas, w_model, E, idx, iterations, huber_k, reject_sigmas, fi
     return theta_out, cov_out, w_out, ok_out
 
 
-@njit(**_JIT)
+@_kernel()
 def ransac_line(a, d_c, strength, u, min_score, min_range_mm, tol_mm, earliest, min_support, support_fraction):
     """RANSAC hypotheses of the linear array's linearised model d² − a² = −2 a l + (l² + r²) from element pairs.
 
@@ -336,7 +350,7 @@ def ransac_line(a, d_c, strength, u, min_score, min_range_mm, tol_mm, earliest, 
     return theta_out, score_out, inl_out
 
 
-@njit(**_JIT)
+@_kernel()
 def main_cluster(w, gap):
     """(A, n) mask of the run of used elements (w > 0, element order) around the strongest one, gaps of at most
     ``gap`` unused elements bridged (robust._main_cluster)."""
@@ -367,7 +381,7 @@ def main_cluster(w, gap):
     return out
 
 
-@njit(**_JIT)
+@_kernel()
 def noise_power(pw, stride):
     """(A,) noise power of |z|² (A, nc, m) float32: per channel the median over every ``stride``-th lag / ln 2
     (exact for complex Gaussian noise, robust to the few lags holding arrivals), median over the live channels
@@ -388,7 +402,7 @@ def noise_power(pw, stride):
     return out
 
 
-@njit(**_JIT)
+@_kernel()
 def _refine_log(pw, a, c, k):
     """Sub-lag peak of pw[a, c] at lag k: parabola through log(pw) at k−1, k, k+1 (offset clipped to ±0.5);
     (k + offset, pw at k) in float64."""
@@ -401,7 +415,7 @@ def _refine_log(pw, a, c, k):
     return k + frac, y0
 
 
-@njit(**_JIT)
+@_kernel()
 def coarse_peaks(pw, thr, lag_lo, lag_hi, k_wrap, width, no_moveout_fraction):
     """Coarse arrivals of one array per acquisition, from the decimated matched-filter power pw (A, nc, m)
     float32 and the detection threshold thr (A,) (same units).
@@ -484,7 +498,7 @@ def coarse_peaks(pw, thr, lag_lo, lag_hi, k_wrap, width, no_moveout_fraction):
     return lag_s, y_s, lag_e, y_e, found_e, no_moveout
 
 
-@njit(**_JIT)
+@_kernel()
 def _circle_point(frame, l, r, psi, out):
     """out (3,) = c + l·u + r·(cos ψ·n1 + sin ψ·n2), frame (4, 3) = (c, u, n1, n2) of the linear array's axis."""
     cs, sn = np.cos(psi), np.sin(psi)
@@ -492,7 +506,7 @@ def _circle_point(frame, l, r, psi, out):
         out[q] = frame[0, q] + l * frame[1, q] + r * (cs * frame[2, q] + sn * frame[3, q])
 
 
-@njit(**_JIT)
+@_kernel()
 def ransac_circle(frame, l, r, elements, d_c, pool, top, tol_mm):
     """Second array's start on the circle of solutions of the linear array's (l, r) (A,) mm: the sphere
     |s − e| = d of each candidate element top (A, kc) cuts the circle s(ψ) in ≤ 2 points; the point with the
@@ -568,7 +582,7 @@ def ransac_circle(frame, l, r, elements, d_c, pool, top, tol_mm):
     return s_out, score_out, inl_out
 
 
-@njit(**_JIT)
+@_kernel()
 def _interp(x, xp, fp):
     """np.interp(x, xp, fp) for a scalar x and increasing xp (end values outside), by bisection."""
     n = xp.shape[0]
@@ -587,7 +601,7 @@ def _interp(x, xp, fp):
     return fp[lo] + t * (fp[hi] - fp[lo])
 
 
-@njit(**_JIT)
+@_kernel()
 def span(w, margin):
     """(A, n) mask of the element index range of w > 0, widened by ``margin`` on both sides (none: all False)."""
     A, n = w.shape
@@ -603,7 +617,7 @@ def span(w, margin):
     return out
 
 
-@njit(**_JIT)
+@_kernel()
 def mahalanobis2(diff, cov):
     """(A,) diffᵀ cov⁻¹ diff for diff (A, p) and cov (A, p, p) (Jacobi-scaled inverse); NaN where singular."""
     A, p = diff.shape
@@ -619,13 +633,13 @@ def mahalanobis2(diff, cov):
     return out
 
 
-@njit(**_JIT)
+@_kernel()
 def _window_lag(d_pred, t0, s0, c, fs, ref):
     """Template-start lag (window samples) of a one-way path d_pred (mm) in a window starting at sample s0."""
     return (d_pred / c - t0) * fs - ref - s0
 
 
-@njit(**_JIT)
+@_kernel()
 def _weight(amp, sig2, e2, d2, mm_per_sample, min_snr):
     """1/σ_d² (mm⁻²) of an element of amplitude amp under per-sample noise variance sig2: σ_d = σ/(amp·sqrt(d2))
     samples (the delay CRLB, d2 = Σh'²); 0 below the matched-filter SNR amp·sqrt(Σh²)/σ = min_snr (linear)."""
@@ -634,7 +648,7 @@ def _weight(amp, sig2, e2, d2, mm_per_sample, min_snr):
     return 0.0
 
 
-@njit(**_JIT)
+@_kernel()
 def envelope_picks(env, s0, t0, d_pred, inside, ok, gate, geom, noise, e2, d2, min_snr):
     """Envelope picks of one array's elements around the predicted paths d_pred (A, n) mm.
 
@@ -686,7 +700,7 @@ def envelope_picks(env, s0, t0, d_pred, inside, ok, gate, geom, noise, e2, d2, m
     return dist, amp, usable, w
 
 
-@njit(**_JIT)
+@_kernel()
 def phase_picks(z, s0, t0, d_pred, inside, ok, flip, geom, tab_phase, tab_delta, tab_mag, noise, e2, d2, min_snr):
     """Carrier-phase picks of one array's elements at the predicted paths d_pred (A, n) mm.
 
