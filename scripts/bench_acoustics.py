@@ -58,22 +58,47 @@ def best_of(fn, repeats=3):
     return min(cpu), min(wall)
 
 
-def throughput(n=256):
+def one_vs_batch(cd, repeats=2):
+    """CPU time (s) per acquisition segmenting ChannelData ``cd`` one acquisition at a time and as one batch (best
+    of ``repeats``; the numba kernels compiled or loaded from their cache beforehand)."""
+    n = cd.n_acq
+    singles = [type(cd)(**{**cd.__dict__, "rf": cd.rf[i : i + 1], "rf2": cd.rf2[i : i + 1]}) for i in range(n)]
+    segment(singles[0])
+    cpu_1, _ = best_of(lambda: [segment(x) for x in singles], repeats)
+    cpu_b, _ = best_of(lambda: segment(cd), repeats)
+    return cpu_1 / n, cpu_b / n
+
+
+def throughput(n=256, n_single=64):
+    """Synthesis and segmentation throughput (one core); segmentation one acquisition at a time beside a batch of
+    ``n_single`` for clean data, configs/sim.toml's [acoustics] and all artefacts (+ image sources, shadowing)."""
+    import tomllib  # noqa: PLC0415
+
     cfg = config_from_dict({"acquisition": {"snr_db": 20.0}})
     rng = np.random.default_rng(0)
     src = np.c_[rng.uniform(-1, 1, n), rng.uniform(10, 60, n), rng.uniform(-1, 1, n)]
-    cd = synthesize(src[:8], cfg, rng, source_axis_in_image=FACING_PROBE)
-    segment(cd)  # warm-up
+    t0 = time.process_time()
+    segment(synthesize(src[:1], cfg, rng, source_axis_in_image=FACING_PROBE))  # first call: compile / load kernels
+    first_call_s = time.process_time() - t0
     cpu_s, wall_s = best_of(lambda: synthesize(src, cfg, np.random.default_rng(1), source_axis_in_image=FACING_PROBE))
     cd = synthesize(src, cfg, np.random.default_rng(1), source_axis_in_image=FACING_PROBE)
     holder = {}
     cpu_g, wall_g = best_of(lambda: holder.setdefault("r", segment(cd)))
     r = segment(cd)
+    art = tomllib.loads(SIM_TOML.read_text())["acoustics"]
+    single = {}
+    for name, acoustics in (("clean", {}), ("sim_toml", art), ("all", {**art, **ALL_ARTEFACTS})):
+        c = config_from_dict({"acquisition": {"snr_db": 20.0}, "acoustics": acoustics})
+        d = synthesize(src[:n_single], c, np.random.default_rng(1), source_axis_in_image=FACING_PROBE)
+        t1, tb = one_vs_batch(d)
+        single[name] = {"one_at_a_time_ms": 1e3 * t1, "one_at_a_time_acq_per_s": 1 / t1, "batch_ms": 1e3 * tb,
+                        "batch_acq_per_s": 1 / tb}
     return {
         "n_acquisitions": n, "arrays": "linear 128 + convex 128", "n_samples": int(cd.rf.shape[2]),
         "synthesis_acq_per_s": n / cpu_s, "synthesis_acq_per_s_wall": n / wall_s,
         "segmentation_acq_per_s": n / cpu_g, "segmentation_acq_per_s_wall": n / wall_g,
         "detected": float(r.ok.mean()), "bi_plane_3d": float(r.is3d.mean()),
+        "first_call_s": first_call_s, "one_at_a_time": single, "n_single": n_single,
     }
 
 
@@ -199,6 +224,7 @@ def amplitude_elevation(snrs, n):
 
 
 SIM_TOML = Path(__file__).resolve().parents[1] / "configs" / "sim.toml"
+ALL_ARTEFACTS = {"image_sources": True, "shadow_tilt_deg": 8.0}  # beside sim.toml's: every artefact on
 
 
 def artefacts_bench(n_single: int, n_draws: int):
@@ -215,10 +241,7 @@ def artefacts_bench(n_single: int, n_draws: int):
         rng = np.random.default_rng(0)
         src = np.c_[rng.uniform(-1, 1, n_single), rng.uniform(10, 60, n_single), rng.uniform(-1, 1, n_single)]
         cd = synthesize(src, cfg, np.random.default_rng(1), source_axis_in_image=FACING_PROBE)
-        singles = [type(cd)(**{**cd.__dict__, "rf": cd.rf[i : i + 1], "rf2": cd.rf2[i : i + 1]}) for i in range(n_single)]
-        segment(singles[0])
-        cpu_1, _ = best_of(lambda: [segment(x) for x in singles], 2)
-        cpu_b, _ = best_of(lambda: segment(cd), 2)
+        cpu_1, cpu_b = (t * n_single for t in one_vs_batch(cd))
         p = np.array([3.0, 35.0, 0.4])
         base = config_from_dict({"acquisition": {"snr_db": 0.0}, "probe": {"biplane": False}})
         am0 = amplitude_model(p[None], base, FACING_PROBE)
@@ -287,6 +310,10 @@ def main(argv=None):
     print(f"  synthesis    {tp['synthesis_acq_per_s']:7.0f} acq/s   (wall {tp['synthesis_acq_per_s_wall']:.0f})")
     print(f"  segmentation {tp['segmentation_acq_per_s']:7.0f} acq/s   (wall {tp['segmentation_acq_per_s_wall']:.0f})"
           f"   goal >= 500")
+    print(f"  first segment() call (numba kernels compiled or loaded from the cache): {tp['first_call_s']:.1f} s CPU")
+    for name, v in tp["one_at_a_time"].items():
+        print(f"  {name:9s} one at a time {v['one_at_a_time_acq_per_s']:5.0f} acq/s ({v['one_at_a_time_ms']:.2f} ms), "
+              f"batch of {tp['n_single']} {v['batch_acq_per_s']:5.0f} acq/s ({v['batch_ms']:.2f} ms)   goal >= 500 one at a time")
     out["localisation_linear"] = localisation(snrs, 6 if q else 24)
     print("\nlinear-array localisation over the field of view (RMSE over 10 positions × draws, detected only):")
     print("  SNR dB | detected | lateral RMSE / CRLB µm (ratio) | range RMSE / CRLB µm (ratio) | max lat / range µm")

@@ -302,3 +302,27 @@ def test_elevation_from_amplitude_with_the_true_model():
     # an amplitude above the model's in-plane value reads as the midplane; unknown inputs give NaN
     e2 = elevation_from_amplitude([1e9, np.nan], [0.0, 0.0], [30.0, 30.0], model)
     assert e2.abs_elevation_mm[0] == 0.0 and np.isnan(e2.abs_elevation_mm[1])
+
+
+# ------------------------------------------------------------------------------------ one at a time == batch
+def test_one_acquisition_at_a_time_gives_the_batch_result():
+    """Each acquisition's RANSAC draws are its own (not a stream shared across the chunk), so segmenting one
+    acquisition at a time, in chunks or in one batch gives the same result. Few hypotheses and low SNR make the
+    draws matter; both arrays, with artefacts (dead elements, feed-through, echoes)."""
+    acoustics = {"impulse": "pzt", "reverberation": True, "image_sources": True, "shadow_tilt_deg": 8.0,
+                 "feedthrough_counts": 3000.0, "dead_elements": 2, "weak_elements": 2}
+    cfg = config_from_dict({"acquisition": {"snr_db": 20.0}, "acoustics": acoustics})
+    src = np.c_[np.linspace(-12, 12, 16), np.linspace(10, 60, 16), np.tile([0.0, 1.0, -1.5, 0.5], 4)]
+    cd = synthesize(src, cfg, np.random.default_rng(5), source_axis_in_image=FACING_PROBE)
+    seg = SegmentationConfig(ransac_hypotheses=8)
+    batch = segment(cd, seg)
+    chunks = segment(cd, seg.model_copy(update={"chunk": 5}))
+    singles = [segment(ChannelData(**{**cd.__dict__, "rf": cd.rf[i : i + 1], "rf2": cd.rf2[i : i + 1]}), seg)
+               for i in range(cd.n_acq)]
+    assert batch.ok.sum() >= 8  # enough found acquisitions for the comparison to mean something
+    for other in [chunks] + [None]:
+        for key in ("ok", "is3d", "quality", "n_elements"):
+            got = getattr(other, key) if other is not None else np.concatenate([getattr(s, key) for s in singles])
+            np.testing.assert_array_equal(got, getattr(batch, key), err_msg=key)
+        pos = other.position_mm() if other is not None else np.concatenate([s.position_mm() for s in singles])
+        np.testing.assert_allclose(pos, batch.position_mm(), rtol=0, atol=1e-9)
