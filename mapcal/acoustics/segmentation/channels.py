@@ -10,7 +10,6 @@ from mapcal.acoustics import arrivals
 from mapcal.config import SegmentationConfig
 
 from . import kernels
-from .robust import _gather
 from .template import Template
 
 
@@ -140,7 +139,7 @@ class _Channels:
         nh = self.H_fine.size
         for i0 in range(0, A, _FINE_BLOCK):
             sl = slice(i0, i0 + _FINE_BLOCK)
-            win = _gather(rf[sl], s0[sl, :, None] + np.arange(N)).astype(np.float32)
+            win = kernels.gather_windows(rf[sl], s0[sl], N)
             Zb = Z[: win.shape[0]]
             np.multiply(sfft.rfft(win, axis=-1), self.H_fine, out=Zb[..., :nh])
             zb = sfft.ifft(Zb, axis=-1)

@@ -743,3 +743,17 @@ def phase_picks(z, s0, t0, d_pred, inside, ok, flip, geom, tab_phase, tab_delta,
             if ok[a]:
                 w[a, i] = _weight(pk, sig2, e2, d2, c / fs, min_snr)
     return dist, amp, usable, w
+
+
+@_kernel()
+def gather_windows(rf, s0, N):
+    """Windows rf[a, i, s0[a, i] : s0[a, i] + N] (A, n, N) as float32, for rf (A, n, S) of any real dtype and
+    window starts s0 (A, n) within 0 .. S − N."""
+    A, n = s0.shape
+    out = np.empty((A, n, N), np.float32)
+    for a in range(A):
+        for i in range(n):
+            k = s0[a, i]
+            for j in range(N):
+                out[a, i, j] = rf[a, i, k + j]
+    return out

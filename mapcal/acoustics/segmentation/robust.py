@@ -1,5 +1,5 @@
-"""Small batched linear-algebra and robust-statistics helpers, and the Gauss-Newton IRLS fit (Huber, then
-rejection) of d_i = |e_i - s| that every stage uses."""
+"""The aperture's main cluster and the Gauss-Newton IRLS fit (Huber, then rejection) of d_i = |e_i - s| that every
+stage uses (both compiled: kernels)."""
 
 from __future__ import annotations
 
@@ -8,13 +8,6 @@ import numpy as np
 from mapcal.config import SegmentationConfig
 
 from . import kernels
-
-
-def _gather(x: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """x[a, i, k[a, i, j]] for x (A, n, N) and integer k (A, n, m) (flat indexing; faster than take_along_axis)."""
-    A, n, N = x.shape
-    base = (np.arange(A * n, dtype=np.int64) * N).reshape(A, n, 1)
-    return np.ascontiguousarray(x).reshape(-1)[base + k]
 
 
 def _main_cluster(w: np.ndarray, gap: int) -> np.ndarray:
