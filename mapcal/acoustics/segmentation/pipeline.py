@@ -30,6 +30,13 @@ def _get(cd, key):
     return getattr(cd, key, None)
 
 
+def _native(a: np.ndarray) -> np.ndarray:
+    """Channel data the compiled kernels can read: native byte order, float16 widened to float32."""
+    if a.dtype == np.float16:
+        return a.astype(np.float32)
+    return a if a.dtype.isnative else a.astype(a.dtype.newbyteorder("="))
+
+
 def _validate(cd, source: str = "channel data") -> None:
     """InputError (one line) for bad channel data (mapcal.acoustics.channel_data's checks plus segmentation's needs)."""
     from mapcal.acoustics.channel_data import _check  # noqa: PLC0415
@@ -55,7 +62,7 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
     input."""
     cfg = config or SegmentationConfig()
     _validate(channel_data)
-    rf = np.asarray(_get(channel_data, "rf"))
+    rf = _native(np.asarray(_get(channel_data, "rf")))
     A = rf.shape[0]
     fs = float(np.asarray(_get(channel_data, "fs")))
     t0 = np.broadcast_to(np.asarray(_get(channel_data, "t0"), float), (A,)).astype(float)
@@ -68,7 +75,7 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
     half = float(np.max(np.abs(line.a)))
     rf2 = _get(channel_data, "rf2") if cfg.biplane else None
     el2 = None if rf2 is None else np.asarray(_get(channel_data, "elements2_mm"), float)
-    rf2 = None if rf2 is None else np.asarray(rf2)
+    rf2 = None if rf2 is None else _native(np.asarray(rf2))
 
     def processors(c_cfg):
         lin = _Channels(line.n, tmpl, fs, rf.shape[2], c, c_cfg, np.hypot(cfg.max_range_mm, 2 * half),
