@@ -28,8 +28,10 @@ _LOOK_BACK_MM = (1.5, 16.0)  # look-back: earlier ranges searched before the tak
 _LOOK_BACK_LATERAL_MM = 2.5  # look-back: lateral offsets searched (±, 0.5 mm steps)
 _LOOK_BACK_POWER = 3.5  # look-back: mean over the aperture of the best of 3 lags' power / noise (noise alone: 1.8)
 _LOOK_BACK_CLIP = 6.0  # ... each element's ratio clipped at this
-_NO_MOVEOUT_FRACTION = 0.7  # share of live coarse channels above threshold at one lag: no moveout
-_MIN_SUPPORT = 3  # coarse elements an earlier arrival needs to be taken (else: retried on every element)
+_NO_MOVEOUT_FRACTION = 0.7  # share of live coarse channels above threshold at one lag: no moveout (the lags,
+# widened by two template lengths, are removed: mapcal.acoustics.segmentation.kernels.coarse_peaks)
+_MIN_SUPPORT = 3  # coarse elements an earlier arrival needs to be taken (else: retried on every element; the
+# earliest RANSAC hypothesis too: mapcal.acoustics.segmentation.kernels.ransac_line)
 _SUPPORT_FRACTION = 0.3  # ... and this share of the competing arrival's support (a 2x stronger echo reaches
 # further across the aperture than the direct wave)
 
@@ -40,64 +42,12 @@ def flag_text(q: int) -> str:
 
 
 def noise_power(pw: np.ndarray) -> np.ndarray:
-    """(A,) per-lag noise power of |z|²: median over lags / ln 2 (exact for complex Gaussian noise, and robust to
-    the few lags that hold arrivals, echoes and feed-through), median over the live channels."""
-    med = np.median(pw[..., ::4], axis=-1) / np.log(2.0)  # every 4th lag: 4x cheaper, as good
-    live = med > 0
-    med = np.where(live, med, np.nan)
-    out = np.nanmedian(med, axis=1)
-    return np.where(np.isfinite(out), out, 0.0)
+    """(A,) per-lag noise power of |z|² (A, nc, m): median over lags / ln 2 (exact for complex Gaussian noise, and
+    robust to the few lags that hold arrivals, echoes and feed-through), median over the live channels (compiled:
+    mapcal.acoustics.segmentation.kernels.noise_power; every 4th lag: 4x cheaper, as good)."""
+    from mapcal.acoustics.segmentation import kernels  # noqa: PLC0415 (the segmentation package imports this module)
 
-
-def no_moveout_mask(above: np.ndarray, live: np.ndarray, halfwidth: int) -> np.ndarray:
-    """(A, m) lags where an arrival sits at the same time on >= 70 % of the live channels (a point source within
-    the field of view never does: its moveout spreads the arrivals), widened by ``halfwidth`` lags."""
-    n_live = np.maximum(live.sum(axis=1), 1)
-    frac = above.sum(axis=1) / n_live[:, None]
-    flat = frac >= _NO_MOVEOUT_FRACTION
-    if halfwidth > 0 and flat.any():
-        c = np.concatenate([np.zeros((flat.shape[0], 1), int), np.cumsum(flat, axis=1)], axis=1)
-        m = flat.shape[1]
-        lo = np.clip(np.arange(m) - halfwidth, 0, m)
-        hi = np.clip(np.arange(m) + halfwidth + 1, 0, m)
-        flat = (c[:, hi] - c[:, lo]) > 0
-    return flat
-
-
-def earliest_peaks(pw: np.ndarray, above: np.ndarray, k_lo: int, k_hi: int, width: int):
-    """Per channel: the first local maximum of pw at or after the first lag in [k_lo, k_hi] where ``above``;
-    (k (A, nc) int, found (A, nc) bool). ``width``: lags searched after the crossing."""
-    A, nc, m = pw.shape
-    gate = np.zeros(m, bool)
-    gate[k_lo : k_hi + 1] = True
-    a = above & gate
-    found = a.any(axis=-1)
-    first = np.argmax(a, axis=-1)
-    offs = np.arange(width + 1)
-    ks = np.clip(first[..., None] + offs, 0, m - 1)
-    v = np.take_along_axis(pw, ks, -1)
-    nxt = np.take_along_axis(pw, np.clip(ks + 1, 0, m - 1), -1)
-    desc = (nxt < v) | (offs == width)
-    j = np.argmax(desc, axis=-1)
-    k = np.clip(first + j, 1, m - 2)
-    return k, found
-
-
-def earliest_hypothesis(counts: np.ndarray, valid: np.ndarray, pred: np.ndarray, pool: np.ndarray,
-                        best: np.ndarray, inl: np.ndarray) -> np.ndarray:
-    """(A,) index of the RANSAC hypothesis to take: among the valid ones (A, K) with at least 3 and 30 % of the
-    best one's inliers ``counts`` (A, K) and at most one inlier in common with it (inl (A, K, nc): a separate
-    arrival, not a hybrid of a noise pick and the best one's picks), the one whose predicted paths ``pred``
-    (A, K, nc) over the detections ``pool`` (A, nc) are shortest (the earliest arrival); else ``best``."""
-    top = np.max(np.where(valid, counts, 0), axis=1, keepdims=True)
-    rows = np.arange(counts.shape[0])
-    shared = np.sum(inl & inl[rows, best][:, None, :], axis=-1)
-    eligible = valid & (counts >= np.maximum(_MIN_SUPPORT, _SUPPORT_FRACTION * top))
-    eligible &= (shared <= 1) | (np.arange(counts.shape[1]) == best[:, None])
-    n = np.maximum(pool.sum(axis=1), 1)[:, None]
-    mean_d = np.sum(np.where(pool[:, None, :], pred, 0.0), axis=-1) / n
-    k = np.argmin(np.where(eligible, mean_d, np.inf), axis=1)
-    return np.where(eligible.any(axis=1), k, best)
+    return kernels.noise_power(np.ascontiguousarray(pw), 4)
 
 
 @dataclass

@@ -9,13 +9,54 @@ import scipy.fft as sfft
 from mapcal.acoustics import arrivals
 from mapcal.config import SegmentationConfig
 
-from .robust import _gather
+from . import kernels
 from .template import Template
 
 
 _COARSE_BLOCK = 4  # acquisitions per coarse FFT block (keeps the transform in cache)
 _FINE_BLOCK = 16  # acquisitions per fine-window FFT block
 _COARSE_BAND = 0.99  # share of the template energy kept by the decimated coarse matched filter
+
+
+_FILTERS: dict = {}  # _filters' cache: one run segments every acquisition with the same geometry and pulse
+
+
+def _filters(tmpl: Template, n_el: int, n_samples: int, gate_samples: int, n_coarse: int):
+    """The per-geometry constants of ``_Channels`` (cached; the arrays are read-only): coarse element subset,
+    coarse band (rfft bin range, its share of the template energy, conj. template spectrum, decimation), fine
+    window length N and its analytic matched filter."""
+    key = (id(tmpl), n_el, n_samples, gate_samples, n_coarse)
+    hit = _FILTERS.get(key)
+    if hit is not None and hit[0] is tmpl:
+        return hit[1]
+    nc = min(n_el, n_coarse)
+    coarse_idx = np.unique(np.round(np.linspace(0, n_el - 1, nc)).astype(int))
+    # coarse band: the contiguous rfft bins that hold _COARSE_BAND of |H|², inverse-transformed at reduced length
+    Hs = tmpl.spectrum(n_samples)
+    p = np.abs(Hs) ** 2
+    order = np.argsort(p)[::-1]
+    cum = np.cumsum(p[order]) / p.sum()
+    need = order[: int(np.searchsorted(cum, _COARSE_BAND)) + 1]
+    lo, hi = int(need.min()), int(need.max()) + 1
+    m = min(int(sfft.next_fast_len(max(hi - lo, 8))), Hs.size)
+    lo = max(0, min(lo - (m - (hi - lo)) // 2, Hs.size - m))
+    band_fraction = float(p[lo : lo + m].sum() / p.sum())
+    H_band = np.conj(Hs[lo : lo + m]).astype(np.complex64)
+    # fine window of N samples: template + gate on both sides
+    N = min(int(sfft.next_fast_len(tmpl.length + 2 * gate_samples + 4, real=True)), n_samples)
+    Hn = tmpl.spectrum(N)
+    wgt = np.full(Hn.size, 2.0)  # analytic signal: positive frequencies doubled
+    wgt[0] = 1.0
+    if N % 2 == 0:
+        wgt[-1] = 1.0
+    H_fine = (np.conj(Hn) * wgt).astype(np.complex64)
+    for arr in (coarse_idx, H_band, H_fine):
+        arr.flags.writeable = False
+    out = (coarse_idx, (lo, lo + m), band_fraction, H_band, n_samples / m, N, H_fine)
+    if len(_FILTERS) > 16:
+        _FILTERS.clear()
+    _FILTERS[key] = (tmpl, out)
+    return out
 
 
 class _Channels:
@@ -25,31 +66,11 @@ class _Channels:
     def __init__(self, n_el: int, tmpl: Template, fs: float, n_samples: int, c_mm_s: float,
                  cfg: SegmentationConfig, max_distance_mm: float, n_coarse: int):
         self.tmpl, self.fs, self.S, self.c, self.cfg = tmpl, fs, n_samples, c_mm_s, cfg
-        nc = min(n_el, n_coarse)
-        self.coarse_idx = np.unique(np.round(np.linspace(0, n_el - 1, nc)).astype(int))
         self.max_distance_mm = max_distance_mm
-        # coarse band: the contiguous rfft bins that hold _COARSE_BAND of |H|², inverse-transformed at reduced length
-        Hs = tmpl.spectrum(n_samples)
-        p = np.abs(Hs) ** 2
-        order = np.argsort(p)[::-1]
-        cum = np.cumsum(p[order]) / p.sum()
-        need = order[: int(np.searchsorted(cum, _COARSE_BAND)) + 1]
-        lo, hi = int(need.min()), int(need.max()) + 1
-        m = min(int(sfft.next_fast_len(max(hi - lo, 8))), Hs.size)
-        lo = max(0, min(lo - (m - (hi - lo)) // 2, Hs.size - m))
-        self.band = (lo, lo + m)
-        self.band_fraction = float(p[lo : lo + m].sum() / p.sum())
-        self.H_band = np.conj(Hs[lo : lo + m]).astype(np.complex64)
-        self.dec = n_samples / m  # full-rate samples per decimated sample
-        # fine window of N samples: template + gate on both sides
-        L = tmpl.length
-        self.N = min(int(sfft.next_fast_len(L + 2 * cfg.gate_samples + 4, real=True)), n_samples)
-        Hn = tmpl.spectrum(self.N)
-        wgt = np.full(Hn.size, 2.0)  # analytic signal: positive frequencies doubled
-        wgt[0] = 1.0
-        if self.N % 2 == 0:
-            wgt[-1] = 1.0
-        self.H_fine = (np.conj(Hn) * wgt).astype(np.complex64)
+        self.geom = np.array([c_mm_s, fs, tmpl.ref, tmpl.length], float)  # for the compiled picks
+        self.coarse_idx, self.band, self.band_fraction, self.H_band, self.dec, self.N, self.H_fine = _filters(
+            tmpl, n_el, n_samples, cfg.gate_samples, n_coarse)
+
 
     def decimated_lag(self, d_mm, t0):
         """Decimated template-start lag (float) of a one-way path d (A, …) mm; the inverse of ``distance``."""
@@ -76,48 +97,21 @@ class _Channels:
             np.square(z.real, out=p)
             p += z.imag**2
         scale = (2.0 / self.dec) ** 2  # decimated |z|² -> fine-window |z|²
-        m = pw.shape[-1]
-        # range gate (a slice of decimated lags): distance = c (t0 + (lag + ref)/fs)
+        # range gate (decimated lags): distance = c (t0 + (lag + ref)/fs); the last template length of lags
+        # wraps around to the record's start (circular correlation: the feed-through would reappear there)
         lag_lo = ((cfg.min_range_mm / c - t0) * fs - tmpl.ref) / self.dec
         lag_hi = ((self.max_distance_mm / c - t0) * fs - tmpl.ref) / self.dec
-        k_lo = int(np.clip(np.ceil(lag_lo.min()), 1, m - 2))
-        k_hi = int(np.clip(np.floor(lag_hi.max()), k_lo, m - 2))
-        # arrivals: the last template length of lags wraps around to the record's start (circular correlation:
-        # the feed-through would reappear there)
-        k_hi = max(k_lo, min(k_hi, int(np.floor((self.S - tmpl.length) / self.dec)) - 1))
-        seg = pw[..., k_lo : k_hi + 1]
-        if np.ptp(t0) > 0:  # per-acquisition gates differ: mask the rest
-            kk_ = np.arange(k_lo, k_hi + 1)
-            g = (kk_ >= lag_lo[:, None]) & (kk_ <= lag_hi[:, None])
-            seg = np.where(g[:, None, :], seg, -1.0)
+        k_wrap = int(np.floor((self.S - tmpl.length) / self.dec)) - 1
         # arrivals: noise from the median power (robust to echoes and feed-through), no-moveout lags removed,
-        # the earliest peak per channel beside the strongest (mapcal.arrivals)
+        # the earliest peak per channel beside the strongest (mapcal.arrivals; kernels.coarse_peaks)
         noise = arrivals.noise_power(pw) * scale / self.band_fraction
         floor = 2 * tmpl.e2 * (1 / 12 if rf.dtype.kind in "iu" else 1e-24 * float(pw.max(initial=1e-30)) * scale)
         noise = np.maximum(noise, floor)  # at least the quantisation noise
         thr = 10 ** (cfg.detect_db / 10) * noise / scale
-        above = pw >= thr[:, None, None].astype(np.float32)
-        live = np.any(pw[..., ::8] > 0, axis=-1)
         w = int(np.ceil(2 * tmpl.length / self.dec)) + 1
-        flat = arrivals.no_moveout_mask(above, live, w)
-        no_moveout = flat[:, k_lo : k_hi + 1].any(axis=1)
-        if no_moveout.any():
-            pw = np.where(flat[:, None, :], np.float32(0.0), pw)
-            above &= ~flat[:, None, :]
-            seg = np.where(flat[:, None, k_lo : k_hi + 1], -1.0, seg)
-        k = np.argmax(seg, axis=-1) + k_lo  # (A, nc) strongest
-        k_e, found_e = arrivals.earliest_peaks(pw, above, k_lo, k_hi, w)
-
-        def refine(k):
-            kk = k[..., None]
-            y0, ym, yp = (np.take_along_axis(pw, kk + o, -1)[..., 0].astype(np.float64) for o in (0, -1, 1))
-            lm, l0, lp = (np.log(np.maximum(v, 1e-30)) for v in (ym, y0, yp))
-            den = lm - 2 * l0 + lp
-            frac = np.clip(np.where(den < 0, 0.5 * (lm - lp) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
-            return (k + frac) * self.dec, y0 * scale
-
-        lag, y0 = refine(k)
-        lag_e, y0_e = refine(k_e)
+        k, y0, k_e, y0_e, found_e, no_moveout = kernels.coarse_peaks(pw, thr, lag_lo, lag_hi, k_wrap, w,
+                                                                     arrivals._NO_MOVEOUT_FRACTION)
+        lag, y0, lag_e, y0_e = k * self.dec, y0 * scale, k_e * self.dec, y0_e * scale
         ratio = y0 / noise[:, None]
         pool = ratio >= 10 ** (cfg.detect_db / 10)
         ratio_e = y0_e / noise[:, None]
@@ -145,7 +139,7 @@ class _Channels:
         nh = self.H_fine.size
         for i0 in range(0, A, _FINE_BLOCK):
             sl = slice(i0, i0 + _FINE_BLOCK)
-            win = _gather(rf[sl], s0[sl, :, None] + np.arange(N)).astype(np.float32)
+            win = kernels.gather_windows(rf[sl], s0[sl], N)
             Zb = Z[: win.shape[0]]
             np.multiply(sfft.rfft(win, axis=-1), self.H_fine, out=Zb[..., :nh])
             zb = sfft.ifft(Zb, axis=-1)
@@ -157,53 +151,23 @@ class _Channels:
         inside = finite & (kp >= 1) & (kp <= N - tmpl.length - 1)
         return z, env, s0, kp, inside
 
-    def pick_envelope(self, env, kp, inside, gate: float):
-        """Per element: template-start lag (window samples) at the envelope maximum within ±gate of kp, refined by
-        a parabola through log|z|² (exact for a Gaussian envelope); amplitude (input units); usable (bool)."""
-        tmpl, N = self.tmpl, self.N
-        hi = N - tmpl.length - 1
-        g = int(np.floor(gate + 0.5))
-        k0 = np.rint(kp).astype(np.int64)
-        offs = np.arange(-g - 1, g + 2)
-        ks = k0[..., None] + offs  # gate plus one guard lag on each side
-        e = _gather(env, np.clip(ks, 0, N - 1))
-        valid = (ks >= 1) & (ks <= hi) & (np.abs(ks - kp[..., None]) <= gate + 0.5)
-        valid[..., 0] = valid[..., -1] = False
-        j = np.argmax(np.where(valid, e, -1.0), axis=-1)[..., None]
-        e0, em, ep = (np.take_along_axis(e, j + o, -1)[..., 0] for o in (0, -1, 1))
-        lm, l0, lp = (np.log(np.maximum(v, 1e-30)) for v in (em, e0, ep))
-        den = lm - 2 * l0 + lp
-        frac = np.clip(np.where(den < 0, 0.5 * (lm - lp) / np.where(den < 0, den, -1.0), 0.0), -1.0, 1.0)
-        peak = np.exp(0.5 * (l0 - 0.25 * (lm - lp) * frac))
-        lag = (k0 + offs[j[..., 0]]) + frac
-        amp = peak / tmpl.e2
-        return lag, amp, inside & np.any(valid, axis=-1) & (amp > 0)
-
-    def pick_phase(self, z, kp, inside, flip: bool):
-        """Per element: template-start lag from the carrier phase at the lag nearest the reference kp (the fitted
-        arrival), with an inverted pulse (phase + π) allowed when nearer if ``flip``; amplitude; usable."""
-        tmpl, N = self.tmpl, self.N
-        kn = np.rint(np.clip(kp, 0, N - tmpl.length)).astype(np.int64)
-        zn = _gather(z, kn[..., None])[..., 0]
-        ph = np.angle(zn)
-        delta = tmpl.delay_from_phase(ph)
-        if flip:  # an inverted pulse (a directivity side lobe): take it when nearer kp
-            delta_n = tmpl.delay_from_phase(ph - np.pi)
-            delta = np.where(np.abs(kn - delta_n - kp) < np.abs(kn - delta - kp), delta_n, delta)
-        lag = kn - delta
-        amp = np.abs(zn) / (tmpl.e2 * tmpl.mag_at(delta))
-        return lag, amp, inside & (amp > 0)
-
-    def weights(self, amp, noise, usable, min_snr_db: float, phase: bool):
-        """1/σ_d² (mm⁻²) per element from its amplitude and the noise (CRLB of the phase or of the envelope
-        delay), 0 below ``min_snr_db`` (matched-filter output SNR A·sqrt(Σh²)/σ)."""
+    def pick_envelope(self, env, s0, t0, d_pred, inside, gate: float, noise, min_snr_db: float, ok):
+        """Per element: the envelope maximum within ±gate samples of the predicted path d_pred (A, n) mm (windows
+        ``env`` from ``windows`` starting at s0), refined by a parabola through log|z|² (exact for a Gaussian
+        envelope). Returns the one-way path (A, n) mm, amplitude (input units), usable, and the weight 1/σ_d²
+        (mm⁻², envelope-delay CRLB; 0 below ``min_snr_db`` matched-filter SNR or where ok (A,) is False)."""
         tmpl = self.tmpl
-        sig2 = noise[:, None] / (2 * tmpl.e2)  # per-sample noise variance
-        d2 = tmpl.d2 if phase else tmpl.d2_env
-        var_d = sig2 / np.maximum(amp**2 * d2, 1e-300) * (self.c / self.fs) ** 2
-        snr_mf = amp * np.sqrt(tmpl.e2 / sig2)
-        keep = usable & (snr_mf >= 10 ** (min_snr_db / 20))
-        return np.where(keep, 1.0 / np.where(keep, var_d, 1.0), 0.0)
+        return kernels.envelope_picks(env, s0, t0, np.asarray(d_pred, float), inside, ok, float(gate), self.geom,
+                                      noise, tmpl.e2, tmpl.d2_env, 10 ** (min_snr_db / 20))
+
+    def pick_phase(self, z, s0, t0, d_pred, inside, flip: bool, noise, min_snr_db: float, ok):
+        """Per element: the path from the carrier phase at the lag nearest the predicted path d_pred (A, n) mm (the
+        fitted arrival), an inverted pulse (phase + π) allowed when nearer if ``flip``; amplitude, usable and
+        weight as ``pick_envelope`` (phase-delay CRLB)."""
+        tmpl = self.tmpl
+        return kernels.phase_picks(z, s0, t0, np.asarray(d_pred, float), inside, ok, flip, self.geom,
+                                   tmpl.tab_phase, tmpl.tab_delta, tmpl.tab_mag, noise, tmpl.e2, tmpl.d2,
+                                   10 ** (min_snr_db / 20))
 
     def summary(self, amp, usable, noise):
         """Array amplitude (RMS over elements, noise-debiased), strongest channel's SNR (dB), noise σ."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Mapping
 
 import numpy as np
@@ -17,10 +18,24 @@ from .results import ArrayArrivals, SegmentationResult
 from .template import _template
 
 
+@functools.lru_cache(maxsize=8)
+def _line(elements_bytes: bytes) -> _Line:
+    """The linear array's axis from its element centres (n, 3) mm as bytes (cached: a run segments every
+    acquisition with the same probe). Read-only by convention."""
+    return _Line(np.frombuffer(elements_bytes, dtype=float).reshape(-1, 3))
+
+
 def _get(cd, key):
     if isinstance(cd, Mapping):
         return cd.get(key)
     return getattr(cd, key, None)
+
+
+def _native(a: np.ndarray) -> np.ndarray:
+    """Channel data the compiled kernels can read: native byte order, float16 widened to float32."""
+    if a.dtype == np.float16:
+        return a.astype(np.float32)
+    return a if a.dtype.isnative else a.astype(a.dtype.newbyteorder("="))
 
 
 def _validate(cd, source: str = "channel data") -> None:
@@ -48,7 +63,7 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
     input."""
     cfg = config or SegmentationConfig()
     _validate(channel_data)
-    rf = np.asarray(_get(channel_data, "rf"))
+    rf = _native(np.asarray(_get(channel_data, "rf")))
     A = rf.shape[0]
     fs = float(np.asarray(_get(channel_data, "fs")))
     t0 = np.broadcast_to(np.asarray(_get(channel_data, "t0"), float), (A,)).astype(float)
@@ -57,11 +72,11 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
     pulse = _get(channel_data, "pulse")
     tmpl = _template(None if pulse is None else np.asarray(pulse, float).tobytes(), None if f0 is None else float(f0),
                      fs, cfg.fractional_bandwidth)
-    line = _Line(np.asarray(_get(channel_data, "elements_mm"), float))
+    line = _line(np.ascontiguousarray(_get(channel_data, "elements_mm"), dtype=float).tobytes())
     half = float(np.max(np.abs(line.a)))
     rf2 = _get(channel_data, "rf2") if cfg.biplane else None
     el2 = None if rf2 is None else np.asarray(_get(channel_data, "elements2_mm"), float)
-    rf2 = None if rf2 is None else np.asarray(rf2)
+    rf2 = None if rf2 is None else _native(np.asarray(rf2))
 
     def processors(c_cfg):
         lin = _Channels(line.n, tmpl, fs, rf.shape[2], c, c_cfg, np.hypot(cfg.max_range_mm, 2 * half),
@@ -78,11 +93,10 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
     full_cfg = cfg.model_copy(update={"coarse_elements": line.n})
     retry = cfg.retry_all_elements and lin.coarse_idx.size < line.n
     lin_f = processors(full_cfg)[0] if retry else None
-    rng = np.random.default_rng(cfg.seed)
     parts = []
     for i0 in range(0, A, cfg.chunk):
         sl = slice(i0, min(A, i0 + cfg.chunk))  # a view, not a copy
-        parts.append(_segment_chunk(lin, line, rf[sl], t0[sl], rng, cfg, cvx, None if rf2 is None else rf2[sl], el2,
+        parts.append(_segment_chunk(lin, line, rf[sl], t0[sl], cfg, cvx, None if rf2 is None else rf2[sl], el2,
                                     lin_f, full_cfg))
     r = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     res = _assemble(line, r)

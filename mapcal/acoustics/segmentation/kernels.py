@@ -1,0 +1,759 @@
+"""Compiled (numba) kernels for the per-acquisition small-system work: the robust Gauss-Newton fit of one-way
+paths, RANSAC hypothesis scoring, envelope picks and the robust noise level. Each loops over acquisitions in
+compiled code, so one acquisition costs what its share of a batch costs (issue 16: one at a time as fast as in
+batches).
+
+Shapes: A acquisitions, n elements (columns), p parameters (2: the linear array's θ = (l, r²), mm and mm²;
+3: a 3-D position s, mm). Distances mm. Compiled on first use and cached on disk (numba's ``cache=True``:
+``NUMBA_CACHE_DIR``, else ``__pycache__`` next to this file, else the user's cache directory); where none is
+writable each process compiles in memory.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_OPTS = dict(nogil=True, error_model="numpy")
+
+
+def _kernel(**opts):
+    """njit with the on-disk cache, or without it where numba finds no writable cache location (a read-only
+    install: then each process compiles on first use)."""
+
+    def wrap(f):
+        try:
+            return njit(cache=True, **_OPTS, **opts)(f)
+        except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+            return njit(cache=False, **_OPTS, **opts)(f)
+
+    return wrap
+
+
+@_kernel()
+def _residuals(theta, E, el, dm, m, r, J):
+    """Residuals r[j] = dm[j] − d_j and ∂d_j/∂θ into J[j] (j < m) of the elements el (m,): p = 2: the line,
+    E[k, 0] = element coordinate a along the array, θ = (l, g = r²), d = sqrt((a − l)² + g); p = 3: point
+    elements E[k] (3,), θ = s, d = |s − e|. d is clamped at 1e-6 mm."""
+    if theta.shape[0] == 2:
+        l, g = theta[0], max(theta[1], 0.0)
+        for j in range(m):
+            da = l - E[el[j], 0]
+            d = np.sqrt(max(da * da + g, 1e-12))
+            r[j] = dm[j] - d
+            J[j, 0] = da / d
+            J[j, 1] = 0.5 / d
+    else:
+        for j in range(m):
+            k = el[j]
+            x, y, z = theta[0] - E[k, 0], theta[1] - E[k, 1], theta[2] - E[k, 2]
+            d = np.sqrt(max(x * x + y * y + z * z, 1e-12))
+            r[j] = dm[j] - d
+            J[j, 0] = x / d
+            J[j, 1] = y / d
+            J[j, 2] = z / d
+
+
+@_kernel()
+def _lu_det(M, p):
+    """In-place LU with partial pivoting of M (p, p); returns (det, perm)."""
+    perm = np.arange(p)
+    det = 1.0
+    for c in range(p):
+        piv = c
+        for r in range(c + 1, p):
+            if abs(M[r, c]) > abs(M[piv, c]):
+                piv = r
+        if piv != c:
+            for q in range(p):
+                M[c, q], M[piv, q] = M[piv, q], M[c, q]
+            perm[c], perm[piv] = perm[piv], perm[c]
+            det = -det
+        det *= M[c, c]
+        if M[c, c] == 0.0:
+            return 0.0, perm
+        for r in range(c + 1, p):
+            f = M[r, c] / M[c, c]
+            M[r, c] = f
+            for q in range(c + 1, p):
+                M[r, q] -= f * M[c, q]
+    return det, perm
+
+
+@_kernel()
+def _lu_solve(LU, perm, b, p):
+    """x with (P⁻¹ L U) x = b for the factors of ``_lu_det``."""
+    x = np.empty(p)
+    for r in range(p):
+        x[r] = b[perm[r]]
+    for r in range(p):
+        for q in range(r):
+            x[r] -= LU[r, q] * x[q]
+    for r in range(p - 1, -1, -1):
+        for q in range(r + 1, p):
+            x[r] -= LU[r, q] * x[q]
+        x[r] /= LU[r, r]
+    return x
+
+
+@_kernel()
+def _scaled(M, p):
+    """Jacobi scaling of M (p, p): (M / sqrt(|m_ii| |m_jj|), s, ok) with s = 1/sqrt|m_ii| (1 where m_ii = 0);
+    ok False where M has a non-finite entry or a zero diagonal."""
+    s = np.empty(p)
+    ok = True
+    for r in range(p):
+        dg = abs(M[r, r])
+        ok = ok and dg > 0
+        s[r] = 1.0 / np.sqrt(dg) if dg > 0 else 1.0
+    Mn = np.empty((p, p))
+    for r in range(p):
+        for q in range(p):
+            ok = ok and np.isfinite(M[r, q])
+            Mn[r, q] = M[r, q] * s[r] * s[q]
+    return Mn, s, ok
+
+
+@_kernel()
+def solve_small(M, b, p, rcond):
+    """x with M x = b (p ≤ 3) after Jacobi scaling; (x, ok), x = 0 where M is singular (|det| ≤ rcond scaled)."""
+    Mn, s, ok = _scaled(M, p)
+    x = np.zeros(p)
+    if not ok:
+        return x, False
+    det, perm = _lu_det(Mn, p)
+    if not (np.isfinite(det) and abs(det) > rcond):
+        return x, False
+    bn = np.empty(p)
+    for r in range(p):
+        bn[r] = b[r] * s[r]
+    y = _lu_solve(Mn, perm, bn, p)
+    for r in range(p):
+        x[r] = y[r] * s[r]
+    return x, True
+
+
+@_kernel()
+def inverse_small(M, p):
+    """M⁻¹ (p ≤ 3) after Jacobi scaling; (inv, ok), NaN where singular (scaled |det| ≤ 1e-14)."""
+    Mn, s, ok = _scaled(M, p)
+    inv = np.full((p, p), np.nan)
+    if not ok:
+        return inv, False
+    det, perm = _lu_det(Mn, p)
+    if not abs(det) > 1e-14:
+        return inv, False
+    e = np.zeros(p)
+    for q in range(p):
+        e[:] = 0.0
+        e[q] = 1.0
+        col = _lu_solve(Mn, perm, e, p)
+        for r in range(p):
+            inv[r, q] = col[r] * s[r] * s[q]
+    return inv, True
+
+
+@_kernel()
+def _median_sorted(v, m):
+    """Median of the first m entries of the sorted v (mean of the two middle ones)."""
+    return 0.5 * (v[(m - 1) // 2] + v[m // 2])
+
+
+@_kernel()
+def irls(theta0, d_meas, w_model, E, idx, iterations, huber_k, reject_sigmas, fixed_scale, g_index):
+    """Robust Gauss-Newton of d_i = model(θ, element idx[i]) per acquisition (``_residuals``): Huber weights (scale
+    1.4826·median|u|, at least 1, re-estimated at the first and the first rejection iteration unless
+    ``fixed_scale``), then rejection of |u| > ``reject_sigmas`` in the last two iterations; u = residual·sqrt(w).
+
+    θ0 (A, p); d_meas (A, n) mm; w_model (A, n) = 1/σ_d² (0: unused); E (n_model, p or 1); idx (n,) int.
+    ``g_index`` ≥ 0: that parameter is kept ≥ 0. Returns θ (A, p), cov (A, p, p) (scaled by max(1, χ²/dof)),
+    final weights w (A, n), ok (A,)."""
+    A, p = theta0.shape
+    n = d_meas.shape[1]
+    n_huber = max(1, iterations - 2)
+    theta_out = theta0.copy()
+    cov_out = np.full((A, p, p), np.nan)
+    w_out = np.zeros((A, n))
+    ok_out = np.zeros(A, np.bool_)
+    cols = np.empty(n, np.int64)
+    el = np.empty(n, np.int64)
+    dm = np.empty(n)
+    wm = np.empty(n)
+    sq = np.empty(n)
+    r = np.empty(n)
+    w = np.empty(n)
+    J = np.empty((n, p))
+    au = np.empty(n)
+    for a in range(A):
+        m = 0
+        for i in range(n):
+            if w_model[a, i] > 0:
+                cols[m] = i
+                el[m] = idx[i]
+                dm[m] = d_meas[a, i]
+                wm[m] = w_model[a, i]
+                sq[m] = np.sqrt(w_model[a, i])  # 1/σ
+                m += 1
+        theta = theta_out[a]
+        ok = True
+        scale = 1.0
+        for it in range(iterations + 1):
+            _residuals(theta, E, el, dm, m, r, J)
+            if not fixed_scale and (it == 0 or it == n_huber):
+                if m > 0:
+                    for j in range(m):
+                        au[j] = abs(r[j] * sq[j])
+                    srt = np.sort(au[:m])
+                    scale = max(1.4826 * _median_sorted(srt, m), 1.0)
+                else:
+                    scale = 1.4826
+            for j in range(m):
+                un = abs(r[j] * sq[j]) / scale
+                if it < n_huber:
+                    rob = 1.0 if un <= huber_k else huber_k / max(un, 1e-12)
+                else:
+                    rob = 1.0 if un <= reject_sigmas else 0.0
+                w[j] = wm[j] * rob
+            if it == iterations:
+                break
+            M = np.zeros((p, p))
+            b = np.zeros(p)
+            for j in range(m):
+                for q in range(p):
+                    b[q] += J[j, q] * w[j] * r[j]
+                    for t in range(p):
+                        M[q, t] += J[j, q] * w[j] * J[j, t]
+            tr = 0.0
+            for q in range(p):
+                tr += M[q, q]
+            for q in range(p):
+                M[q, q] += 1e-9 * tr
+            step, good = solve_small(M, b, p, 1e-14)
+            ok = ok and good
+            for q in range(p):
+                theta[q] += step[q]
+            if g_index >= 0:
+                theta[g_index] = max(theta[g_index], 0.0)
+        M = np.zeros((p, p))
+        n_used = 0
+        chi2 = 0.0
+        for j in range(m):
+            if w[j] > 0:
+                n_used += 1
+            chi2 += w[j] * r[j] * r[j]
+            for q in range(p):
+                for t in range(p):
+                    M[q, t] += J[j, q] * w[j] * J[j, t]
+            w_out[a, cols[j]] = w[j]
+        inv, good = inverse_small(M, p)
+        chi2 /= max(n_used - p, 1)
+        f = max(chi2, 1.0)
+        for q in range(p):
+            for t in range(p):
+                cov_out[a, q, t] = inv[q, t] * f
+        ok_out[a] = ok and good and n_used > p
+    return theta_out, cov_out, w_out, ok_out
+
+
+@_kernel()
+def ransac_line(a, d_c, strength, u, min_score, min_range_mm, tol_mm, earliest, min_support, support_fraction):
+    """RANSAC hypotheses of the linear array's linearised model d² − a² = −2 a l + (l² + r²) from element pairs.
+
+    a (nc,) element coordinates along the array (mm); d_c (A, nc) picked paths (mm); strength (A, nc) (> 0: a
+    detection); u (2, K) uniform draws choosing each hypothesis' pair among the detections (the same for every
+    acquisition, so an acquisition's result does not depend on its batch). The best hypothesis has the most
+    inliers (|pred − d| < tol_mm; ties: the stronger set); with ``earliest`` (mapcal.acoustics.arrivals), the
+    earliest one with ≥ max(min_support, support_fraction·most) inliers sharing ≤ 1 with the best. Returns its
+    θ = (l, r²) (A, 2), score (A,) and inliers (A, nc)."""
+    A, nc = d_c.shape
+    K = u.shape[1]
+    theta_out = np.zeros((A, 2))
+    score_out = np.full(A, -1.0)
+    inl_out = np.zeros((A, nc), np.bool_)
+    order = np.empty(nc, np.int64)
+    th = np.empty((K, 2))
+    valid = np.empty(K, np.bool_)
+    cnt = np.empty(K, np.int64)
+    score = np.empty(K)
+    mean_d = np.empty(K)
+    inl = np.empty((K, nc), np.bool_)
+    for ac in range(A):
+        npool = 0
+        s_all = 0.0
+        for c in range(nc):
+            if strength[ac, c] > 0:
+                order[npool] = c
+                npool += 1
+                s_all += strength[ac, c]
+        q = npool
+        for c in range(nc):
+            if not strength[ac, c] > 0:
+                order[q] = c
+                q += 1
+        m = max(npool, 2)
+        den_tie = np.log1p(s_all + 1)
+        for k in range(K):
+            i = min(int(u[0, k] * m), m - 1)
+            j = min(int(u[1, k] * (m - 1)), m - 2)
+            if j >= i:
+                j += 1
+            ei, ej = order[i], order[j]
+            ai, aj = a[ei], a[ej]
+            bi = d_c[ac, ei] ** 2 - ai**2
+            bj = d_c[ac, ej] ** 2 - aj**2
+            da = ai - aj
+            sep = abs(da) > 1e-9
+            l = -(bi - bj) / (2 * da) if sep else 0.0
+            g = bi + 2 * ai * l - l**2
+            valid[k] = sep and npool >= max(min_score, 2) and g >= min_range_mm**2
+            th[k, 0] = l
+            th[k, 1] = max(g, 0.0)
+            n_in = 0
+            s_in = 0.0
+            sd = 0.0
+            for c in range(nc):
+                pred = np.sqrt((a[c] - l) ** 2 + th[k, 1])
+                pool = strength[ac, c] > 0
+                hit = pool and abs(pred - d_c[ac, c]) < tol_mm
+                inl[k, c] = hit
+                if hit:
+                    n_in += 1
+                    s_in += strength[ac, c]
+                if pool:
+                    sd += pred
+            cnt[k] = n_in
+            mean_d[k] = sd / max(npool, 1)
+            score[k] = n_in + 0.5 * np.log1p(s_in) / den_tie if valid[k] else -1.0
+        best = np.argmax(score)
+        if earliest:
+            top = 0
+            for k in range(K):
+                if valid[k] and cnt[k] > top:
+                    top = cnt[k]
+            need = max(min_support, support_fraction * top)
+            pick, low = -1, np.inf
+            for k in range(K):
+                if not (valid[k] and cnt[k] >= need):
+                    continue
+                shared = 0
+                for c in range(nc):
+                    if inl[k, c] and inl[best, c]:
+                        shared += 1
+                if (shared <= 1 or k == best) and mean_d[k] < low:
+                    pick, low = k, mean_d[k]
+            if pick >= 0:
+                best = pick
+        theta_out[ac, 0] = th[best, 0]
+        theta_out[ac, 1] = th[best, 1]
+        score_out[ac] = score[best]
+        inl_out[ac] = inl[best]
+    return theta_out, score_out, inl_out
+
+
+@_kernel()
+def main_cluster(w, gap):
+    """(A, n) mask of the run of used elements (w > 0, element order) around the strongest one, gaps of at most
+    ``gap`` unused elements bridged (robust._main_cluster)."""
+    A, n = w.shape
+    out = np.zeros((A, n), np.bool_)
+    comp = np.zeros(n, np.int64)
+    for a in range(A):
+        k = 0
+        for i in range(n):
+            if w[a, i] > w[a, k]:
+                k = i
+        # bridged[i]: a used element within ±gap; components: runs of bridged lags
+        cur = 0
+        prev = False
+        for i in range(n):
+            br = False
+            for t in range(max(0, i - gap), min(n, i + gap + 1)):
+                if w[a, t] > 0:
+                    br = True
+                    break
+            if br and not prev:
+                cur += 1
+            comp[i] = cur if br else 0
+            prev = br
+        if comp[k] > 0:
+            for i in range(n):
+                out[a, i] = w[a, i] > 0 and comp[i] == comp[k]
+    return out
+
+
+@_kernel()
+def noise_power(pw, stride):
+    """(A,) noise power of |z|² (A, nc, m) float32: per channel the median over every ``stride``-th lag / ln 2
+    (exact for complex Gaussian noise, robust to the few lags holding arrivals), median over the live channels
+    (median > 0); 0 where none is live."""
+    A, nc, m = pw.shape
+    out = np.zeros(A)
+    med = np.empty(nc)
+    ln2 = np.log(2.0)
+    for a in range(A):
+        n_live = 0
+        for c in range(nc):
+            v = np.median(pw[a, c, ::stride])
+            if v > 0:
+                med[n_live] = v / ln2
+                n_live += 1
+        if n_live:
+            out[a] = np.median(med[:n_live])
+    return out
+
+
+@_kernel()
+def _refine_log(pw, a, c, k):
+    """Sub-lag peak of pw[a, c] at lag k: parabola through log(pw) at k−1, k, k+1 (offset clipped to ±0.5);
+    (k + offset, pw at k) in float64."""
+    y0 = np.float64(pw[a, c, k])
+    lm = np.log(max(np.float64(pw[a, c, k - 1]), 1e-30))
+    l0 = np.log(max(y0, 1e-30))
+    lp = np.log(max(np.float64(pw[a, c, k + 1]), 1e-30))
+    den = lm - 2 * l0 + lp
+    frac = min(max(0.5 * (lm - lp) / den, -0.5), 0.5) if den < 0 else 0.0
+    return k + frac, y0
+
+
+@_kernel()
+def coarse_peaks(pw, thr, lag_lo, lag_hi, k_wrap, width, no_moveout_fraction):
+    """Coarse arrivals of one array per acquisition, from the decimated matched-filter power pw (A, nc, m)
+    float32 and the detection threshold thr (A,) (same units).
+
+    Range gate: lags ceil(lag_lo[a]) .. floor(lag_hi[a]) (decimated template-start lags), within 1 .. m−2 and
+    before ``k_wrap`` (circular correlation wraps the record's start there). No moveout (mapcal.acoustics.arrivals):
+    lags where ≥ ``no_moveout_fraction`` of the live channels are above thr, widened by ``width`` lags; when one
+    lies in the gate, pw is zeroed there (in place) and those lags are skipped. Per channel: the strongest lag in
+    the gate and the earliest peak (first local maximum, within ``width`` lags, after the first lag above thr),
+    each refined by a log-parabola. Returns (lag_s, y_s, lag_e, y_e, found_e) (A, nc) (lags in decimated samples,
+    y = pw at the peak) and no_moveout (A,)."""
+    A, nc, m = pw.shape
+    lag_s = np.zeros((A, nc))
+    y_s = np.zeros((A, nc))
+    lag_e = np.zeros((A, nc))
+    y_e = np.zeros((A, nc))
+    found_e = np.zeros((A, nc), np.bool_)
+    no_moveout = np.zeros(A, np.bool_)
+    cnt = np.zeros(m, np.int64)
+    flat0 = np.zeros(m, np.bool_)
+    flat = np.zeros(m, np.bool_)
+    for a in range(A):
+        k_lo = min(max(int(np.ceil(lag_lo[a])), 1), m - 2)
+        k_hi = min(max(int(np.floor(lag_hi[a])), k_lo), m - 2)
+        k_hi = max(k_lo, min(k_hi, k_wrap))
+        t = np.float32(thr[a])
+        n_live = 0
+        cnt[:] = 0
+        for c in range(nc):
+            live = False
+            for k in range(0, m, 8):
+                if pw[a, c, k] > 0:
+                    live = True
+                    break
+            n_live += live
+            for k in range(m):
+                if pw[a, c, k] >= t:
+                    cnt[k] += 1
+        any_flat = False
+        for k in range(m):
+            flat0[k] = cnt[k] / max(n_live, 1) >= no_moveout_fraction
+            any_flat = any_flat or flat0[k]
+        for k in range(m):
+            f = flat0[k]
+            if width > 0 and any_flat and not f:
+                for q in range(max(0, k - width), min(m, k + width + 1)):
+                    if flat0[q]:
+                        f = True
+                        break
+            flat[k] = f
+        nm = False
+        for k in range(k_lo, k_hi + 1):
+            nm = nm or flat[k]
+        no_moveout[a] = nm
+        if nm:
+            for c in range(nc):
+                for k in range(m):
+                    if flat[k]:
+                        pw[a, c, k] = 0.0
+        for c in range(nc):
+            ks, best = k_lo, np.float32(-2.0)
+            first = -1
+            for k in range(k_lo, k_hi + 1):
+                v = np.float32(-1.0) if (nm and flat[k]) else pw[a, c, k]
+                if v > best:
+                    ks, best = k, v
+                if first < 0 and pw[a, c, k] >= t:
+                    first = k
+            lag_s[a, c], y_s[a, c] = _refine_log(pw, a, c, ks)
+            found_e[a, c] = first >= 0
+            f0 = max(first, 0)
+            j = width
+            for o in range(width):
+                kk = min(f0 + o, m - 1)
+                if pw[a, c, min(kk + 1, m - 1)] < pw[a, c, kk]:
+                    j = o
+                    break
+            ke = min(max(f0 + j, 1), m - 2)
+            lag_e[a, c], y_e[a, c] = _refine_log(pw, a, c, ke)
+    return lag_s, y_s, lag_e, y_e, found_e, no_moveout
+
+
+@_kernel()
+def _circle_point(frame, l, r, psi, out):
+    """out (3,) = c + l·u + r·(cos ψ·n1 + sin ψ·n2), frame (4, 3) = (c, u, n1, n2) of the linear array's axis."""
+    cs, sn = np.cos(psi), np.sin(psi)
+    for q in range(3):
+        out[q] = frame[0, q] + l * frame[1, q] + r * (cs * frame[2, q] + sn * frame[3, q])
+
+
+@_kernel()
+def ransac_circle(frame, l, r, elements, d_c, pool, top, tol_mm):
+    """Second array's start on the circle of solutions of the linear array's (l, r) (A,) mm: the sphere
+    |s − e| = d of each candidate element top (A, kc) cuts the circle s(ψ) in ≤ 2 points; the point with the
+    most inliers (|d_pred − d| < tol_mm among the detections ``pool`` (A, n)), refined by 4 Gauss-Newton steps in
+    ψ on them. frame (4, 3) = (c, u, n1, n2); elements (n, 3) mm; d_c (A, n) mm. Returns s (A, 3), best score
+    (A,) (-1: no candidate) and the inliers (A, n)."""
+    A, n = d_c.shape
+    kc = top.shape[1]
+    s_out = np.zeros((A, 3))
+    score_out = np.full(A, -1)
+    inl_out = np.zeros((A, n), np.bool_)
+    el = np.empty(n)
+    rho = np.empty(n)
+    alpha = np.empty(n)
+    e2n = np.empty(n)
+    for i in range(n):
+        rel = elements[i] - frame[0]
+        el[i] = np.sum(rel * frame[1])
+        a1, a2 = np.sum(rel * frame[2]), np.sum(rel * frame[3])
+        rho[i] = np.hypot(a1, a2)
+        alpha[i] = np.arctan2(a2, a1)
+        e2n[i] = np.sum(elements[i] ** 2)
+    psi = np.empty(2 * kc)
+    cand = np.empty(2 * kc, np.bool_)
+    p = np.empty(3)
+    ds = np.empty(3)
+    for a in range(A):
+        la, ra = l[a], r[a]
+        for j in range(kc):
+            t = top[a, j]
+            K = ((la - el[t]) ** 2 + ra**2 + rho[t] ** 2 - d_c[a, t] ** 2) / (2 * ra * max(rho[t], 1e-9))
+            cand[j] = cand[kc + j] = pool[a, t] and abs(K) <= 1.0 + tol_mm / max(ra, 1e-9)
+            acs = np.arccos(min(max(K, -1.0), 1.0))
+            psi[j] = alpha[t] + acs
+            psi[kc + j] = alpha[t] - acs
+        best, best_score = 0, -1
+        for j in range(2 * kc):
+            _circle_point(frame, la, ra, psi[j], p)
+            p2 = np.sum(p * p)
+            cnt = 0
+            for i in range(n):
+                if pool[a, i]:
+                    d2 = p2 + e2n[i] - 2 * np.sum(p * elements[i])
+                    if abs(np.sqrt(max(d2, 0.0)) - d_c[a, i]) < tol_mm:
+                        cnt += 1
+            sc = cnt if cand[j] else -1
+            if sc > best_score:
+                best, best_score = j, sc
+        _circle_point(frame, la, ra, psi[best], p)
+        p2 = np.sum(p * p)
+        for i in range(n):
+            if pool[a, i]:
+                d2 = p2 + e2n[i] - 2 * np.sum(p * elements[i])
+                inl_out[a, i] = abs(np.sqrt(max(d2, 0.0)) - d_c[a, i]) < tol_mm
+        ps = psi[best]
+        for _ in range(4):  # Gauss-Newton in ψ on the consensus set
+            _circle_point(frame, la, ra, ps, p)
+            for q in range(3):
+                ds[q] = ra * (-np.sin(ps) * frame[2, q] + np.cos(ps) * frame[3, q])
+            num, den = 0.0, 0.0
+            for i in range(n):
+                if inl_out[a, i]:
+                    diff = p - elements[i]
+                    d = np.sqrt(np.sum(diff * diff))
+                    jac = np.sum(diff * ds) / max(d, 1e-9)
+                    num += jac * (d_c[a, i] - d)
+                    den += jac * jac
+            if den > 0:
+                ps += num / den
+        _circle_point(frame, la, ra, ps, p)
+        s_out[a] = p
+        score_out[a] = best_score
+    return s_out, score_out, inl_out
+
+
+@_kernel()
+def _interp(x, xp, fp):
+    """np.interp(x, xp, fp) for a scalar x and increasing xp (end values outside), by bisection."""
+    n = xp.shape[0]
+    if x <= xp[0]:
+        return fp[0]
+    if x >= xp[n - 1]:
+        return fp[n - 1]
+    lo, hi = 0, n - 1
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if xp[mid] <= x:
+            lo = mid
+        else:
+            hi = mid
+    t = (x - xp[lo]) / (xp[hi] - xp[lo])
+    return fp[lo] + t * (fp[hi] - fp[lo])
+
+
+@_kernel()
+def span(w, margin):
+    """(A, n) mask of the element index range of w > 0, widened by ``margin`` on both sides (none: all False)."""
+    A, n = w.shape
+    out = np.zeros((A, n), np.bool_)
+    for a in range(A):
+        first, last = n, -1
+        for i in range(n):
+            if w[a, i] > 0:
+                first = min(first, i)
+                last = i
+        for i in range(max(0, first - margin), min(n, last + margin + 1)):
+            out[a, i] = True
+    return out
+
+
+@_kernel()
+def mahalanobis2(diff, cov):
+    """(A,) diffᵀ cov⁻¹ diff for diff (A, p) and cov (A, p, p) (Jacobi-scaled inverse); NaN where singular."""
+    A, p = diff.shape
+    out = np.full(A, np.nan)
+    for a in range(A):
+        inv, ok = inverse_small(cov[a], p)
+        if ok:
+            s = 0.0
+            for q in range(p):
+                for t in range(p):
+                    s += diff[a, q] * inv[q, t] * diff[a, t]
+            out[a] = s
+    return out
+
+
+@_kernel()
+def _window_lag(d_pred, t0, s0, c, fs, ref):
+    """Template-start lag (window samples) of a one-way path d_pred (mm) in a window starting at sample s0."""
+    return (d_pred / c - t0) * fs - ref - s0
+
+
+@_kernel()
+def _weight(amp, sig2, e2, d2, mm_per_sample, min_snr):
+    """1/σ_d² (mm⁻²) of an element of amplitude amp under per-sample noise variance sig2: σ_d = σ/(amp·sqrt(d2))
+    samples (the delay CRLB, d2 = Σh'²); 0 below the matched-filter SNR amp·sqrt(Σh²)/σ = min_snr (linear)."""
+    if amp * np.sqrt(e2 / sig2) >= min_snr:
+        return 1.0 / (sig2 / max(amp * amp * d2, 1e-300) * mm_per_sample**2)
+    return 0.0
+
+
+@_kernel()
+def envelope_picks(env, s0, t0, d_pred, inside, ok, gate, geom, noise, e2, d2, min_snr):
+    """Envelope picks of one array's elements around the predicted paths d_pred (A, n) mm.
+
+    env = |z|² (A, n, N) float32 on windows starting at samples s0 (A, n); per element the maximum within ±gate
+    of the predicted lag (lags 1 .. N − L − 1), refined by a parabola through log|z|² (float32 as the envelope).
+    geom = (c mm/s, fs Hz, template reference index, L template length); noise (A,) noise power of |z|;
+    e2 = Σh², d2 = Σh'² (envelope); min_snr linear; ok (A,) False: weights 0. Returns the one-way path (A, n) mm
+    (NaN where none), amplitude (A, n) (input units), usable (A, n) and the weight 1/σ_d² (A, n) mm⁻²."""
+    A, n, N = env.shape
+    c, fs, ref, L = geom[0], geom[1], geom[2], int(geom[3])
+    hi = N - L - 1
+    g = int(np.floor(gate + 0.5))
+    dist = np.full((A, n), np.nan)
+    amp = np.zeros((A, n))
+    usable = np.zeros((A, n), np.bool_)
+    w = np.zeros((A, n))
+    tiny = np.float32(1e-30)
+    half = np.float32(0.5)
+    for a in range(A):
+        sig2 = noise[a] / (2 * e2)
+        for i in range(n):
+            x = _window_lag(d_pred[a, i], t0[a], s0[a, i], c, fs, ref)
+            if not (inside[a, i] and np.isfinite(x) and x >= 1 and x <= hi):
+                continue
+            k0 = int(np.rint(x))
+            jb = -1
+            eb = np.float32(-1.0)
+            for o in range(-g, g + 1):
+                k = k0 + o
+                if k >= 1 and k <= hi and abs(k - x) <= gate + 0.5:
+                    e = env[a, i, k]
+                    if jb < 0 or e > eb:
+                        jb, eb = k, e
+            if jb < 0:
+                continue
+            lm, l0, lp = np.log(max(env[a, i, jb - 1], tiny)), np.log(max(eb, tiny)), np.log(max(env[a, i, jb + 1], tiny))
+            den = lm - 2 * l0 + lp
+            frac = np.float32(0.0)
+            if den < 0:
+                frac = min(max(half * (lm - lp) / den, np.float32(-1.0)), np.float32(1.0))
+            pk = np.float64(np.exp(half * (l0 - np.float32(0.25) * (lm - lp) * frac))) / e2
+            if not pk > 0:
+                continue
+            dist[a, i] = c * (t0[a] + ((s0[a, i] + (jb + np.float64(frac))) + ref) / fs)
+            amp[a, i] = pk
+            usable[a, i] = True
+            if ok[a]:
+                w[a, i] = _weight(pk, sig2, e2, d2, c / fs, min_snr)
+    return dist, amp, usable, w
+
+
+@_kernel()
+def phase_picks(z, s0, t0, d_pred, inside, ok, flip, geom, tab_phase, tab_delta, tab_mag, noise, e2, d2, min_snr):
+    """Carrier-phase picks of one array's elements at the predicted paths d_pred (A, n) mm.
+
+    z (A, n, N) complex64 analytic matched-filter output on windows starting at s0 (A, n); per element (predicted
+    lag within 1 .. N − L − 1) the lag kn nearest the prediction, δ with arg R(δ) = arg z[kn] (the template's
+    phase table tab_phase -> tab_delta), the inverted pulse (phase − π) taken where nearer if ``flip``; amplitude
+    |z| / (Σh²·|R(δ)|). geom, noise, e2, d2 (= Σh'², phase), min_snr, ok as ``envelope_picks``. Returns the
+    one-way path (A, n) mm (NaN where none), amplitude, usable, weight 1/σ_d² (A, n) mm⁻²."""
+    A, n, N = z.shape
+    c, fs, ref, L = geom[0], geom[1], geom[2], int(geom[3])
+    dist = np.full((A, n), np.nan)
+    amp = np.zeros((A, n))
+    usable = np.zeros((A, n), np.bool_)
+    w = np.zeros((A, n))
+    pi32 = np.float32(np.pi)
+    two_pi32 = np.float32(2 * np.pi)
+    lo, hi = tab_phase[0], tab_phase[-1]
+    for a in range(A):
+        sig2 = noise[a] / (2 * e2)
+        for i in range(n):
+            x = _window_lag(d_pred[a, i], t0[a], s0[a, i], c, fs, ref)
+            if not (inside[a, i] and np.isfinite(x) and x >= 1 and x <= N - L - 1):
+                continue
+            kn = int(np.rint(min(max(x, 0.0), N - L)))
+            zn = z[a, i, kn]
+            ph = np.float32(np.arctan2(zn.imag, zn.real))
+            u = (ph + pi32) % two_pi32 - pi32
+            delta = _interp(min(max(np.float64(u), lo), hi), tab_phase, tab_delta)
+            if flip:  # an inverted pulse (a directivity side lobe): take it when nearer the prediction
+                u = (ph - pi32 + pi32) % two_pi32 - pi32
+                delta_n = _interp(min(max(np.float64(u), lo), hi), tab_phase, tab_delta)
+                if abs(kn - delta_n - x) < abs(kn - delta - x):
+                    delta = delta_n
+            pk = np.float64(np.abs(zn)) / (e2 * _interp(delta, tab_delta, tab_mag))
+            if not pk > 0:
+                continue
+            dist[a, i] = c * (t0[a] + ((s0[a, i] + (kn - delta)) + ref) / fs)
+            amp[a, i] = pk
+            usable[a, i] = True
+            if ok[a]:
+                w[a, i] = _weight(pk, sig2, e2, d2, c / fs, min_snr)
+    return dist, amp, usable, w
+
+
+@_kernel()
+def gather_windows(rf, s0, N):
+    """Windows rf[a, i, s0[a, i] : s0[a, i] + N] (A, n, N) as float32, for rf (A, n, S) of any real dtype and
+    window starts s0 (A, n) within 0 .. S − N."""
+    A, n = s0.shape
+    out = np.empty((A, n, N), np.float32)
+    for a in range(A):
+        for i in range(n):
+            k = s0[a, i]
+            for j in range(N):
+                out[a, i, j] = rf[a, i, k + j]
+    return out
