@@ -22,7 +22,7 @@ from mapcal.acoustics.segmentation import localisation_crlb, segment
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = tomllib.loads((ROOT / "configs" / "sim.toml").read_text())
-# the rehearsal's artefacts, plus the image sources and shadowing it leaves off (configs/sim.toml says why)
+# the rehearsal's artefacts (image sources and shadowing on, as configs/sim.toml has them)
 REALISTIC = {**SIM["acoustics"], "image_sources": True, "shadow_tilt_deg": 8.0}
 HEADROOM = SIM["acquisition"]["full_scale_headroom_db"]
 FACING_PROBE = np.array([0.0, -1.0, 0.0])
@@ -209,7 +209,9 @@ def test_segment_explain_draws_the_candidates(tmp_path, capsys):
     png = tmp_path / "x.png"
     assert main(["segment", str(tmp_path / "a.npz"), "--explain", "0", "--png", str(png)]) == 0
     err = capsys.readouterr().err
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    head = png.read_bytes()
+    assert head[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    assert int.from_bytes(head[16:20], "big") >= 1400  # two panels: the envelope image and the waveforms
     assert "earliest arrival" in err and "competing: lateral" in err and "range 37.4" in err
     assert main(["segment", str(tmp_path / "a.npz"), "--explain", "5", "--png", str(tmp_path / "y.png")]) == 2
     assert "acquisitions 0..0" in capsys.readouterr().err

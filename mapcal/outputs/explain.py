@@ -6,12 +6,51 @@ from __future__ import annotations
 import numpy as np
 
 from mapcal.acoustics import arrivals
-from mapcal.acoustics.segmentation import segment
+from mapcal.acoustics.segmentation import SegmentationConfig, segment
 from mapcal.errors import InputError
 
 
 def _curve(elements_x, lateral, rng):
     return np.sqrt((elements_x - lateral) ** 2 + rng**2)
+
+
+def _waveforms(ax, one, res, settings, x, n_show: int = 6) -> None:
+    """The ``n_show`` strongest linear-array elements' samples around the fitted arrival (each scaled to its peak,
+    stacked), with the matched-filter template placed at the fitted arrival time over each: the picture behind
+    the pulse check (a ringing pulse, a wrong centre frequency or an overlapping echo shows as a misfit)."""
+    from mapcal.acoustics.segmentation.template import _template  # noqa: PLC0415
+
+    cfg = settings or SegmentationConfig()
+    f0 = cfg.f0_hz if cfg.f0_hz is not None else one.f0
+    pulse = None if one.pulse is None else np.asarray(one.pulse, float)
+    tmpl = _template(None if pulse is None else pulse.tobytes(), None if f0 is None else float(f0), one.fs,
+                     cfg.fractional_bandwidth)
+    c, fs, t0 = one.sos * 1e3, one.fs, float(one.t0[0])
+    d = _curve(x, res.lateral_mm[0], res.range_mm[0])  # fitted one-way path per element, mm
+    amp = np.nan_to_num(np.asarray(res.linear.element_amplitude[0], float), nan=0.0)
+    order = [int(k) for k in np.argsort(amp)[::-1][:n_show] if amp[k] > 0]
+    rf = one.rf[0].astype(float)
+    pre, post = 20, tmpl.length + 20
+    for row, k in enumerate(order):
+        arrival = (d[k] / c - t0) * fs  # samples from the first
+        start = int(np.floor(arrival - tmpl.ref)) - pre
+        idx = np.arange(start, start + pre + post)
+        ok = (idx >= 0) & (idx < rf.shape[1])
+        seg = np.where(ok, rf[k, np.clip(idx, 0, rf.shape[1] - 1)], np.nan)
+        seg = seg - np.nanmedian(rf[k])
+        scale = max(np.nanmax(np.abs(seg)), 1e-9)
+        t_us = (idx - arrival) / fs * 1e6
+        ax.plot(t_us, seg / scale - 2.2 * row, color="0.2", lw=1.0, label="channel data" if row == 0 else None)
+        t_h = (np.arange(tmpl.length) - tmpl.ref) / fs * 1e6
+        hs = tmpl.h * (amp[k] / scale)  # the template at the element's fitted amplitude
+        ax.plot(t_h, hs - 2.2 * row, color="tab:green", lw=1.0, alpha=0.8,
+                label="template at the fitted arrival" if row == 0 else None)
+        ax.text(t_us[0], -2.2 * row + 0.6, f"element {k}", fontsize=7)
+    ax.axvline(0.0, color="lime", lw=0.8)
+    ax.set_yticks([])
+    ax.set_xlabel("time from the fitted arrival (µs)")
+    ax.set_title("strongest elements: samples and template", fontsize=10)
+    ax.legend(loc="lower right", fontsize=8)
 
 
 def explain(data, index: int, settings, path) -> str:
@@ -41,7 +80,7 @@ def explain(data, index: int, settings, path) -> str:
     env = np.abs(hilbert(rf - rf.mean(axis=1, keepdims=True), axis=1))
     db = 20 * np.log10(np.maximum(env, 1e-3) / max(env.max(), 1e-3))
     d_axis = c * (t0 + np.arange(rf.shape[1]) / data.fs)
-    fig, ax = plt.subplots(figsize=(9, 7))
+    fig, (ax, wave_ax) = plt.subplots(1, 2, figsize=(13, 7), gridspec_kw={"width_ratios": [2.2, 1]})
     ax.imshow(db.T, aspect="auto", origin="upper", cmap="gray", vmin=-50, vmax=0,
               extent=[-0.5, rf.shape[0] - 0.5, d_axis[-1], d_axis[0]])
     el = np.arange(rf.shape[0])
@@ -74,6 +113,10 @@ def explain(data, index: int, settings, path) -> str:
         lines.insert(0, "no arrival (no hypothesis passed the fine stages and the acceptance rules)")
     if res.pulse_check is not None:
         lines += res.pulse_check.lines(0)
+    if res.ok[0]:
+        _waveforms(wave_ax, one, res, settings, x)
+    else:
+        wave_ax.set_axis_off()
     ax.set_xlabel("linear-array element")
     ax.set_ylabel("one-way path c·t (mm)")
     ax.set_title(f"acquisition {index}: envelope (dB)", fontsize=10)
