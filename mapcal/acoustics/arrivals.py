@@ -67,38 +67,22 @@ class Choice:
     looked_back: np.ndarray | None = None  # (A,) the look-back moved the pick to an earlier, weaker arrival
 
 
-def choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, idx, tol_mm: float, d_e=None, pool_e=None) -> Choice:
+def choose(line, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, idx, tol_mm: float, d_e, pool_e) -> Choice:
     """Between the hypothesis fitted to each channel's earliest peak (e) and to its strongest peak (s): the
-    earlier one (smaller predicted path on the elements either supports) when it has at least 3 and 30 % of the
-    other's supporting elements; the other is reported as competing when both fit and they differ."""
-    ne, ns = inl_e.sum(axis=1), inl_s.sum(axis=1)
-    both = ok_e & ok_s
-    de = line.predict(theta_e, idx)
-    ds = line.predict(theta_s, idx)
-    union = inl_e | inl_s
-    nu = np.maximum(union.sum(axis=1), 1)
-    diff = np.sum(np.where(union, de - ds, 0.0), axis=1) / nu  # mean path difference (mm), e minus s
-    same = np.sum(union & (np.abs(de - ds) < tol_mm), axis=1) >= 0.5 * nu
-    e_earlier = diff < 0
-    strong_enough_e = ne >= np.maximum(_MIN_SUPPORT, _SUPPORT_FRACTION * ns)
-    strong_enough_s = ns >= np.maximum(_MIN_SUPPORT, _SUPPORT_FRACTION * ne)
-    take_e = np.where(both & ~same, np.where(e_earlier, strong_enough_e, ~strong_enough_s),
-                      np.where(both, ne >= ns, ok_e))
-    # when both fit the same arrival, the set with more support gives the better start
-    theta = np.where(take_e[:, None], theta_e, theta_s)
-    other = np.where(take_e[:, None], theta_s, theta_e)
-    competing = both & ~same & strong_enough_e & strong_enough_s
-    support = np.where(take_e, ne, ns)
-    # an earlier arrival rejected for support, or too few subset elements to judge: retry on every element
-    ambiguous = (both & ~same & e_earlier & ~take_e) | (support < _MIN_SUPPORT)
-    if d_e is not None:  # an earlier detection inside the taken arrival's aperture that it does not explain
-        d_taken = line.predict(theta, idx)
-        inl = np.where(take_e[:, None], inl_e, inl_s)
-        c = np.cumsum(inl, axis=1)
-        inside = (c > 0) & (c < c[:, -1:]) | inl
-        ambiguous |= np.any(pool_e & inside & (d_e < d_taken - tol_mm), axis=1)
-    return Choice(theta, ok_e | ok_s, competing, other, support, np.where(take_e, ns, ne), take_e,
-                  ambiguous, np.where(take_e[:, None], inl_e, inl_s))
+    earlier one (smaller mean predicted path on the elements either supports) when it has at least 3 and 30 % of
+    the other's supporting elements; the other is reported as competing when both fit and they differ. When both
+    fit the same arrival, the set with more support gives the better start. Ambiguous (retried on every
+    element): an earlier arrival rejected for support, too few subset elements to judge, or an earlier detection
+    (d_e, pool_e (A, nc)) inside the taken arrival's aperture that it does not explain. (Compiled:
+    mapcal.acoustics.segmentation.kernels.choose_arrival.)"""
+    from mapcal.acoustics.segmentation import kernels  # noqa: PLC0415 (the segmentation package imports this module)
+
+    take_e, competing, support, support_other, ambiguous = kernels.choose_arrival(
+        np.ascontiguousarray(line.a[idx]), theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, float(tol_mm),
+        np.asarray(d_e, float), np.asarray(pool_e, bool), _MIN_SUPPORT, _SUPPORT_FRACTION)
+    t = take_e[:, None]
+    return Choice(np.where(t, theta_e, theta_s), ok_e | ok_s, competing, np.where(t, theta_s, theta_e), support,
+                  support_other, take_e, ambiguous, np.where(t, inl_e, inl_s))
 
 
 def look_back(choice: Choice, line, ch, min_range_mm: float, enabled: bool = True) -> None:
@@ -161,8 +145,9 @@ def _record(choice: Choice, ch) -> None:
 
 def quality(choice: Choice, no_moveout: np.ndarray, rf: np.ndarray) -> np.ndarray:
     """(A,) int quality flags of one array's coarse stage (bits COMPETING, CLIPPED, NO_MOVEOUT)."""
+    from mapcal.acoustics.segmentation import kernels  # noqa: PLC0415
+
     q = np.where(choice.competing, COMPETING, 0) | np.where(no_moveout, NO_MOVEOUT, 0)
     if rf.dtype == np.int16:
-        clipped = (rf.max(axis=(1, 2)) >= 32767) | (rf.min(axis=(1, 2)) <= -32768)
-        q = q | np.where(clipped, CLIPPED, 0)
+        q = q | np.where(kernels.clipped(rf), CLIPPED, 0)
     return q.astype(np.int64)

@@ -70,6 +70,8 @@ class _Channels:
         self.geom = np.array([c_mm_s, fs, tmpl.ref, tmpl.length], float)  # for the compiled picks
         self.coarse_idx, self.band, self.band_fraction, self.H_band, self.dec, self.N, self.H_fine = _filters(
             tmpl, n_el, n_samples, cfg.gate_samples, n_coarse)
+        self.geom_dec = np.array([c_mm_s, fs, tmpl.ref, self.dec], float)  # for the compiled coarse stage
+        self.keep_raw = False  # detect keeps the unzeroed coarse power (raw_power) for a retry on more elements
 
 
     def decimated_lag(self, d_mm, t0):
@@ -81,83 +83,77 @@ class _Channels:
         """One-way path (mm) of a template-start lag (samples from sample 0)."""
         return self.c * (t0[:, None] + (lag + self.tmpl.ref) / self.fs)
 
-    def detect(self, rf: np.ndarray, t0: np.ndarray):
+    def detect(self, rf: np.ndarray, t0: np.ndarray, prior=None):
         """Coarse envelope peaks of the subset: distances d_c (A, nc) mm, detection strength (A, nc) (peak power
         over noise where above ``detect_db``, else 0), noise power of the fine |z| (A,), coarse SNR (dB) of the
-        strongest subset channel (A,)."""
-        cfg, tmpl, fs, c = self.cfg, self.tmpl, self.fs, self.c
+        strongest subset channel (A,). ``prior`` = (pw (A, k, m), element indices (k,)): the decimated |z|² of
+        elements already filtered (``raw_power`` of a subset's pass on the same acquisitions), not recomputed."""
+        cfg, tmpl = self.cfg, self.tmpl
         lo, hi = self.band
         A = rf.shape[0]
         pw = np.empty((A, self.coarse_idx.size, hi - lo), np.float32)
-        for i0 in range(0, A, _COARSE_BLOCK):  # matched filter in cache-sized blocks of acquisitions
-            x = rf[i0 : i0 + _COARSE_BLOCK, self.coarse_idx, :].astype(np.float32)
-            X = sfft.rfft(x, axis=-1)
-            z = sfft.ifft(X[..., lo:hi] * self.H_band, axis=-1, overwrite_x=True)
-            p = pw[i0 : i0 + _COARSE_BLOCK]
-            np.square(z.real, out=p)
-            p += z.imag**2
-        scale = (2.0 / self.dec) ** 2  # decimated |z|² -> fine-window |z|²
+        todo = np.arange(self.coarse_idx.size)
+        if prior is not None:
+            where = np.searchsorted(self.coarse_idx, prior[1])
+            pw[:, where] = prior[0]
+            todo = np.setdiff1d(todo, where)
+        rows = self.coarse_idx[todo]
+        if todo.size:
+            for i0 in range(0, A, _COARSE_BLOCK):  # matched filter in cache-sized blocks of acquisitions
+                x = rf[i0 : i0 + _COARSE_BLOCK, rows, :].astype(np.float32)
+                X = sfft.rfft(x, axis=-1)
+                z = sfft.ifft(X[..., lo:hi] * self.H_band, axis=-1, overwrite_x=True)
+                if prior is None:
+                    p = pw[i0 : i0 + _COARSE_BLOCK]
+                    np.square(z.real, out=p)
+                    p += z.imag**2
+                else:
+                    pw[i0 : i0 + _COARSE_BLOCK, todo] = z.real**2 + z.imag**2
+        self.raw_power = pw.copy() if self.keep_raw else None  # before the no-moveout lags are zeroed
         # range gate (decimated lags): distance = c (t0 + (lag + ref)/fs); the last template length of lags
-        # wraps around to the record's start (circular correlation: the feed-through would reappear there)
-        lag_lo = ((cfg.min_range_mm / c - t0) * fs - tmpl.ref) / self.dec
-        lag_hi = ((self.max_distance_mm / c - t0) * fs - tmpl.ref) / self.dec
-        k_wrap = int(np.floor((self.S - tmpl.length) / self.dec)) - 1
+        # wraps around to the record's start (circular correlation: the feed-through would reappear there).
         # arrivals: noise from the median power (robust to echoes and feed-through), no-moveout lags removed,
-        # the earliest peak per channel beside the strongest (mapcal.arrivals; kernels.coarse_peaks)
-        noise = arrivals.noise_power(pw) * scale / self.band_fraction
-        floor = 2 * tmpl.e2 * (1 / 12 if rf.dtype.kind in "iu" else 1e-24 * float(pw.max(initial=1e-30)) * scale)
-        noise = np.maximum(noise, floor)  # at least the quantisation noise
-        thr = 10 ** (cfg.detect_db / 10) * noise / scale
+        # the earliest peak per channel beside the strongest (mapcal.arrivals; kernels.coarse_detect)
+        scale = (2.0 / self.dec) ** 2  # decimated |z|² -> fine-window |z|²
+        k_wrap = int(np.floor((self.S - tmpl.length) / self.dec)) - 1
         w = int(np.ceil(2 * tmpl.length / self.dec)) + 1
-        k, y0, k_e, y0_e, found_e, no_moveout = kernels.coarse_peaks(pw, thr, lag_lo, lag_hi, k_wrap, w,
-                                                                     arrivals._NO_MOVEOUT_FRACTION)
-        lag, y0, lag_e, y0_e = k * self.dec, y0 * scale, k_e * self.dec, y0_e * scale
-        ratio = y0 / noise[:, None]
-        pool = ratio >= 10 ** (cfg.detect_db / 10)
-        ratio_e = y0_e / noise[:, None]
-        pool_e = found_e & (ratio_e >= 10 ** (cfg.detect_db / 10))
-        peak_amp = np.sqrt(y0.max(axis=1)) / tmpl.e2
-        snr = 20 * np.log10(np.maximum(peak_amp, 1e-30) / np.sqrt(noise / (2 * tmpl.e2)))
-        self.earliest = (self.distance(lag_e, t0), np.where(pool_e, ratio_e, 0.0), no_moveout)
+        d_s, st_s, d_e, st_e, no_moveout, noise, snr = kernels.coarse_detect(
+            pw, np.asarray(t0, float), self.geom_dec, np.array([cfg.min_range_mm, self.max_distance_mm]),
+            np.array([scale, self.band_fraction, tmpl.e2]), rf.dtype.kind in "iu", 10 ** (cfg.detect_db / 10),
+            k_wrap, w, arrivals._NO_MOVEOUT_FRACTION)
+        self.earliest = (d_e, st_e, no_moveout)
         self.power = (pw, noise / scale, t0)  # arrivals: decimated |z|² and its noise level, for the look-back
-        self.strongest = (self.distance(lag, t0), np.where(pool, ratio, 0.0))  # for --explain
-        return self.distance(lag, t0), np.where(pool, ratio, 0.0), noise, snr
+        self.strongest = (d_s, st_s)  # for --explain
+        return d_s, st_s, noise, snr
 
     def windows(self, rf: np.ndarray, t0: np.ndarray, d_pred: np.ndarray):
-        """Analytic matched-filter output z (A, n, N) and its power |z|² on windows around the predicted arrivals
-        d_pred (A, n) mm; window starts s0 (A, n), predicted lag kp in window samples, whether the window holds it."""
+        """Analytic matched-filter output z (A, n, N) complex64 on windows around the predicted arrivals d_pred
+        (A, n) mm; window starts s0 (A, n), predicted lag kp in window samples, whether the window holds it."""
         tmpl, fs, c, N, S = self.tmpl, self.fs, self.c, self.N, self.S
         G = self.cfg.gate_samples
         kp_abs = (d_pred / c - t0[:, None]) * fs - tmpl.ref  # predicted template-start lag (samples)
         finite = np.isfinite(kp_abs)
         kp_abs = np.where(finite, kp_abs, -1e9)
         s0 = np.clip(np.floor(kp_abs).astype(np.int64) - G - 1, 0, S - N)
-        A, n = s0.shape
-        z = np.empty((A, n, N), np.complex64)
-        env = np.empty((A, n, N), np.float32)
-        Z = np.zeros((min(A, _FINE_BLOCK), n, N), np.complex64)
-        nh = self.H_fine.size
+        A = s0.shape[0]
+        parts = []
         for i0 in range(0, A, _FINE_BLOCK):
             sl = slice(i0, i0 + _FINE_BLOCK)
             win = kernels.gather_windows(rf[sl], s0[sl], N)
-            Zb = Z[: win.shape[0]]
-            np.multiply(sfft.rfft(win, axis=-1), self.H_fine, out=Zb[..., :nh])
-            zb = sfft.ifft(Zb, axis=-1)
-            z[sl] = zb
-            e = env[sl]
-            np.square(zb.real, out=e)
-            e += zb.imag**2
+            # the analytic signal: the one-sided spectrum (H_fine doubles it) zero-padded to N by the inverse
+            parts.append(sfft.ifft(sfft.rfft(win, axis=-1) * self.H_fine, n=N, axis=-1))
+        z = parts[0] if len(parts) == 1 else np.concatenate(parts)
         kp = kp_abs - s0
         inside = finite & (kp >= 1) & (kp <= N - tmpl.length - 1)
-        return z, env, s0, kp, inside
+        return z, s0, kp, inside
 
-    def pick_envelope(self, env, s0, t0, d_pred, inside, gate: float, noise, min_snr_db: float, ok):
+    def pick_envelope(self, z, s0, t0, d_pred, inside, gate: float, noise, min_snr_db: float, ok):
         """Per element: the envelope maximum within ±gate samples of the predicted path d_pred (A, n) mm (windows
-        ``env`` from ``windows`` starting at s0), refined by a parabola through log|z|² (exact for a Gaussian
+        ``z`` from ``windows`` starting at s0), refined by a parabola through log|z|² (exact for a Gaussian
         envelope). Returns the one-way path (A, n) mm, amplitude (input units), usable, and the weight 1/σ_d²
         (mm⁻², envelope-delay CRLB; 0 below ``min_snr_db`` matched-filter SNR or where ok (A,) is False)."""
         tmpl = self.tmpl
-        return kernels.envelope_picks(env, s0, t0, np.asarray(d_pred, float), inside, ok, float(gate), self.geom,
+        return kernels.envelope_picks(z, s0, t0, np.asarray(d_pred, float), inside, ok, float(gate), self.geom,
                                       noise, tmpl.e2, tmpl.d2_env, 10 ** (min_snr_db / 20))
 
     def pick_phase(self, z, s0, t0, d_pred, inside, flip: bool, noise, min_snr_db: float, ok):
@@ -170,11 +166,6 @@ class _Channels:
                                    10 ** (min_snr_db / 20))
 
     def summary(self, amp, usable, noise):
-        """Array amplitude (RMS over elements, noise-debiased), strongest channel's SNR (dB), noise σ."""
-        sig = np.sqrt(noise / (2 * self.tmpl.e2))
-        n = np.sum(usable, axis=1)
-        a2 = np.where(usable, amp**2 - 2 * sig[:, None] ** 2 / self.tmpl.e2, 0.0)
-        amplitude = np.where(n > 0, np.sqrt(np.maximum(a2.sum(1) / np.maximum(n, 1), 0.0)), np.nan)
-        peak = np.where(usable, amp, 0.0).max(axis=1)
-        snr = np.where(n > 0, 20 * np.log10(np.maximum(peak, 1e-30) / sig), np.nan)
-        return amplitude, snr, sig
+        """Array amplitude (RMS over elements, noise-debiased), strongest channel's SNR (dB), noise σ (A,) each
+        (``kernels.array_summary``)."""
+        return kernels.array_summary(amp, usable, noise, self.tmpl.e2)

@@ -32,13 +32,10 @@ def _ransac_line(line: _Line, idx, d_c, strength, cfg, stage: int, tol_mm, min_s
     (``kernels.ransac_line``; ``earliest``: mapcal.acoustics.arrivals' earliest consistent arrival), then
     Gauss-Newton on the consensus set. Returns θ = (l, r²) (A, 2), ok (A,) and the consensus set (A, nc)."""
     u = _draws(cfg.seed, cfg.ransac_hypotheses, stage)
-    theta0, score, W = kernels.ransac_line(line.a[idx], np.asarray(d_c, float), np.asarray(strength, float), u,
-                                           min_score, cfg.min_range_mm, tol_mm, earliest, arrivals._MIN_SUPPORT,
-                                           arrivals._SUPPORT_FRACTION)
-    theta1, _, w1, ok1 = _irls(line, theta0, d_c, W.astype(float), cfg, True, 1, iterations=4, idx=idx)
-    ok1 &= np.all(np.isfinite(theta1), axis=1)
-    ok = score >= min_score
-    return np.where(ok1[:, None], theta1, theta0), ok, W
+    return kernels.ransac_line_fit(line.a[idx], np.asarray(d_c, float), np.asarray(strength, float), u, min_score,
+                                   cfg.min_range_mm, tol_mm, earliest, arrivals._MIN_SUPPORT,
+                                   arrivals._SUPPORT_FRACTION, line.E, np.array(idx, np.int64), float(cfg.huber_k),
+                                   float(cfg.reject_sigmas))
 
 
 def _ransac_circle(line: _Line, theta_line, elements, d_c, strength, tol_mm, n_cand: int = 8):
@@ -92,8 +89,8 @@ class _ArrayFit:
         n = self.rf.shape[1]
         # 1. wide gate around the coarse prediction: envelope maxima, RANSAC on all picks, robust fit
         d0 = self.predict(theta0)
-        z, env, s0, kp, inside = ch.windows(self.rf, t0, d0)
-        d, amp, usable, w = ch.pick_envelope(env, s0, t0, d0, inside, cfg.gate_samples, noise, cfg.element_snr_db, ok0)
+        z, s0, kp, inside = ch.windows(self.rf, t0, d0)
+        d, amp, usable, w = ch.pick_envelope(z, s0, t0, d0, inside, cfg.gate_samples, noise, cfg.element_snr_db, ok0)
         theta_r, ok_r, inl = self.ransac(d, w)
         w = w * _main_cluster(w * inl, cfg.aperture_gap)
         theta1, _, w1, ok1 = self._fit(theta_r, d, w)
@@ -102,13 +99,13 @@ class _ArrayFit:
         kp1 = self._kp(theta1, s0)
         moved = ok1 & np.any((np.abs(kp1 - kp) > cfg.gate_samples / 2) & _span(w1, 2 * cfg.aperture_gap), axis=1)
         if np.any(moved):
-            z2, env2, s02, _, ins2 = ch.windows(self.rf[moved], t0[moved], self.predict(theta1[moved]))
-            z[moved], env[moved], s0[moved], inside[moved] = z2, env2, s02, ins2
+            z2, s02, _, ins2 = ch.windows(self.rf[moved], t0[moved], self.predict(theta1[moved]))
+            z[moved], s0[moved], inside[moved] = z2, s02, ins2
         # 3. narrow gate around the fit: envelope picks of weaker elements too, robust refit (twice: the
         #    aperture grows as the fit improves)
         theta2, w2, ok2 = theta1, w1, ok1
         for _ in range(2):
-            d_env, amp, usable, w = ch.pick_envelope(env, s0, t0, self.predict(theta2), inside,
+            d_env, amp, usable, w = ch.pick_envelope(z, s0, t0, self.predict(theta2), inside,
                                                      cfg.narrow_gate_samples, noise, cfg.narrow_snr_db, ok1)
             w = w * _main_cluster(w * _span(w2, cfg.aperture_grow), cfg.aperture_gap)
             theta2, cov2, w2, ok2 = self._fit(theta2, d_env, w, iterations=min(cfg.iterations, 3))
@@ -119,16 +116,13 @@ class _ArrayFit:
         theta, cov, wf, ok3, d = theta2, cov2, w2, ok2, d_env
         amp_p, us_p = amp, usable
         if cfg.subsample == "phase":
-            span = _span(w2, cfg.aperture_grow)
-            a_env = np.where(w2 > 0, amp, 0.0)
-            core = (a_env >= a_env.max(axis=1, keepdims=True) * 10 ** (-cfg.core_db / 20)) & (w2 > 0)
-            core &= _main_cluster(np.where(core, a_env, 0.0), cfg.aperture_gap)  # arrivals: bridge dead/weak elements
-            # the phase lattice is unambiguous only if the envelope fit predicts each core arrival to a fraction
-            # of a period (phase_pin_periods)
-            J = self.model.jacobian(theta2, np.maximum(self.model.predict(theta2), 1e-9))
-            J = J[:, -n:] if self.d_other is not None else J
-            sd_k = np.sqrt(np.maximum(np.einsum("anp,apq,anq->an", J, np.nan_to_num(cov2), J), 0)) * ch.fs / ch.c
-            pin = np.all(np.where(core, sd_k, 0.0) <= cfg.phase_pin_periods / ch.tmpl.f_bar, axis=1)
+            # core: the strongest elements' main cluster (arrivals: it bridges dead/weak elements); the phase
+            # lattice is unambiguous only if the envelope fit predicts each core arrival to a fraction of a
+            # period (phase_pin_periods; kernels.phase_setup)
+            span, core, pin = kernels.phase_setup(w2, amp, np.ascontiguousarray(theta2, float), cov2,
+                                                  np.ascontiguousarray(self.model.E[-n:]), int(cfg.aperture_grow),
+                                                  int(cfg.aperture_gap), 10 ** (-cfg.core_db / 20), ch.fs, ch.c,
+                                                  cfg.phase_pin_periods / ch.tmpl.f_bar)
             for i in range(cfg.phase_passes):
                 first = i == 0 and cfg.phase_passes > 1
                 d, amp_p, us_p, w3 = ch.pick_phase(z, s0, t0, self.predict(theta), inside,
@@ -146,12 +140,12 @@ class _ArrayFit:
         return dict(theta=theta, cov=cov, w=wf, d=d, ok=ok3 & ok2, amp=amp_p, usable=us_p)
 
 
-def _linear_part(lin: _Channels, line: _Line, rf, t0, stage: int, cfg) -> dict:
+def _linear_part(lin: _Channels, line: _Line, rf, t0, stage: int, cfg, prior=None) -> dict:
     """The linear array's stages for a chunk of acquisitions; a dict of per-acquisition arrays. ``stage``: the
-    first of its three RANSAC stages (``_draws``)."""
+    first of its three RANSAC stages (``_draws``); ``prior``: coarse powers already computed (``_Channels.detect``)."""
     tol = cfg.consensus_samples * lin.c / lin.fs
     tol_fine = cfg.fine_consensus_samples * lin.c / lin.fs
-    d_c, strength, noise, snr_c = lin.detect(rf, t0)
+    d_c, strength, noise, snr_c = lin.detect(rf, t0, prior)
     # arrivals: hypotheses from each channel's strongest and earliest peak; the earliest consistent one is taken
     theta_s, ok_s, inl_s = _ransac_line(line, lin.coarse_idx, d_c, strength, cfg, stage, tol, 2)
     d_e, strength_e, no_moveout = lin.earliest
@@ -184,10 +178,11 @@ def _segment_chunk(lin: _Channels, line: _Line, rf, t0, cfg, cvx: _Channels | No
                    lin_full: _Channels | None = None, full_cfg=None):
     """All stages for a chunk of acquisitions; returns a dict of per-acquisition arrays. ``lin_full``: retry the
     linear array's acquisitions without an arrival with the coarse search on every element."""
+    lin.keep_raw = lin_full is not None
     out = _linear_part(lin, line, rf, t0, 0, cfg)
     again = np.flatnonzero(~out["ok"] | out.pop("ambiguous"))  # arrivals: an under-supported earlier arrival too
-    if lin_full is not None and again.size:
-        p2 = _linear_part(lin_full, line, rf[again], t0[again], 3, full_cfg)
+    if lin_full is not None and again.size:  # the subset's coarse powers are reused: only the other elements
+        p2 = _linear_part(lin_full, line, rf[again], t0[again], 3, full_cfg, (lin.raw_power[again], lin.coarse_idx))
         p2.pop("ambiguous")
         take = again[p2["ok"]]
         for k in out:

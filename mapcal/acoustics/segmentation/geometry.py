@@ -7,6 +7,12 @@ import numpy as np
 from mapcal.errors import InputError
 
 
+def _kernels():
+    from . import kernels  # noqa: PLC0415 (compiled: imported on the first fit, not with the package)
+
+    return kernels
+
+
 class _Line:
     """The linear array's axis: centre c, unit direction u (increasing element index) and the perpendicular
     frame n1 (towards +y), n2 = u × n1. A source is s = c + l·u + r·(cos ψ·n1 + sin ψ·n2); the array measures
@@ -32,6 +38,9 @@ class _Line:
         self.frame = np.stack([self.centre, u, n1, self.n2])  # (4, 3) for the compiled kernels
 
     def predict(self, theta: np.ndarray, idx=None) -> np.ndarray:
+        """One-way paths (…, n) mm of θ (…, 2) to the elements (idx: those)."""
+        if idx is None and np.ndim(theta) == 2:
+            return _kernels().predict_paths(np.ascontiguousarray(theta, float), self.E)
         a = self.a if idx is None else self.a[idx]
         d2 = (a - theta[..., :1]) ** 2 + np.maximum(theta[..., 1:2], 0.0)
         return np.sqrt(np.maximum(d2, 1e-12))
@@ -60,6 +69,9 @@ class _Points:
         self.E = np.ascontiguousarray(self.elements)  # the compiled fit's element table (n, 3)
 
     def predict(self, theta: np.ndarray, idx=None) -> np.ndarray:
+        """One-way paths (…, n) mm of s (…, 3) to the elements (idx: those)."""
+        if idx is None and np.ndim(theta) == 2:
+            return _kernels().predict_paths(np.ascontiguousarray(theta, float), self.E)
         e = self.elements if idx is None else self.elements[idx]
         diff = theta[..., None, :] - e
         return np.sqrt(np.maximum(np.sum(diff * diff, axis=-1), 1e-12))

@@ -55,6 +55,26 @@ def _residuals(theta, E, el, dm, m, r, J):
 
 
 @_kernel()
+def predict_paths(theta, E):
+    """One-way paths (A, n) mm of θ (A, p) to the n elements of the table E: p = 2, the line (E (n, 1) element
+    coordinates a, θ = (l, r²): sqrt((a − l)² + max(r², 0))); p = 3, points (E (n, 3), θ = s: |s − e|); at
+    least 1e-6 mm (geometry._Line.predict, _Points.predict)."""
+    A, p = theta.shape
+    n = E.shape[0]
+    out = np.empty((A, n))
+    for q in range(A):
+        if p == 2:
+            l, g = theta[q, 0], max(theta[q, 1], 0.0)
+            for i in range(n):
+                out[q, i] = np.sqrt(max((E[i, 0] - l) ** 2 + g, 1e-12))
+        else:
+            for i in range(n):
+                x, y, z = theta[q, 0] - E[i, 0], theta[q, 1] - E[i, 1], theta[q, 2] - E[i, 2]
+                out[q, i] = np.sqrt(max(x * x + y * y + z * z, 1e-12))
+    return out
+
+
+@_kernel()
 def _lu_det(M, p):
     """In-place LU with partial pivoting of M (p, p); returns (det, perm)."""
     perm = np.arange(p)
@@ -351,6 +371,24 @@ def ransac_line(a, d_c, strength, u, min_score, min_range_mm, tol_mm, earliest, 
 
 
 @_kernel()
+def ransac_line_fit(a, d_c, strength, u, min_score, min_range_mm, tol_mm, earliest, min_support, support_fraction,
+                    E, idx, huber_k, reject_sigmas):
+    """``ransac_line``, then 4 fixed-scale Gauss-Newton iterations (``irls``) on each consensus set (the model's
+    elements idx (nc,) of the element table E (n, 1)); the refined θ where finite and the fit succeeded, else
+    the hypothesis. Returns θ (A, 2), ok (A,) (score ≥ min_score) and the consensus set (A, nc)."""
+    theta0, score, W = ransac_line(a, d_c, strength, u, min_score, min_range_mm, tol_mm, earliest, min_support,
+                                   support_fraction)
+    theta1, _, _, ok1 = irls(theta0, d_c, W.astype(np.float64), E, idx, 4, huber_k, reject_sigmas, True, 1)
+    A = theta0.shape[0]
+    ok = np.empty(A, np.bool_)
+    for q in range(A):
+        if ok1[q] and np.isfinite(theta1[q, 0]) and np.isfinite(theta1[q, 1]):
+            theta0[q, 0], theta0[q, 1] = theta1[q, 0], theta1[q, 1]
+        ok[q] = score[q] >= min_score
+    return theta0, ok, W
+
+
+@_kernel()
 def main_cluster(w, gap):
     """(A, n) mask of the run of used elements (w > 0, element order) around the strongest one, gaps of at most
     ``gap`` unused elements bridged (robust._main_cluster)."""
@@ -499,6 +537,63 @@ def coarse_peaks(pw, thr, lag_lo, lag_hi, k_wrap, width, no_moveout_fraction):
 
 
 @_kernel()
+def coarse_detect(pw, t0, geom, gate, scale, int_data, detect_ratio, k_wrap, width, no_moveout_fraction):
+    """The coarse stage of one array after the matched filter, fused (one call per chunk): noise level
+    (``noise_power``, every 4th lag), its floor, the detection threshold, ``coarse_peaks`` (pw (A, nc, m) float32,
+    the decimated |z|², zeroed in place at no-moveout lags) and the picks as paths.
+
+    t0 (A,) s; geom = (c mm/s, fs Hz, template ref, decimation); gate = (min, max) one-way path (mm); scale =
+    ((2/decimation)², band fraction, Σh²) (decimated -> fine |z|², the band's share of the template energy);
+    ``int_data``: the noise floor is int quantisation (else 1e-24 of the largest power); detect_ratio the
+    detection threshold (linear power ratio). Returns (d_s, strength_s, d_e, strength_e) (A, nc) (mm; power
+    over noise where detected, else 0), no_moveout (A,), noise (A,) (fine |z|² units) and the strongest
+    channel's coarse SNR (A,) dB."""
+    A, nc, m = pw.shape
+    c, fs, ref, dec = geom[0], geom[1], geom[2], geom[3]
+    sc, band_fraction, e2 = scale[0], scale[1], scale[2]
+    if int_data:
+        floor = 2 * e2 * (1.0 / 12)  # the quantisation noise
+    else:
+        top = np.float32(1e-30)
+        for a in range(A):
+            for i in range(nc):
+                for k in range(m):
+                    top = max(top, pw[a, i, k])
+        floor = 2 * e2 * (1e-24 * np.float64(top) * sc)
+    noise = noise_power(pw, 4) * sc / band_fraction
+    thr = np.empty(A)
+    lag_lo = np.empty(A)
+    lag_hi = np.empty(A)
+    for a in range(A):
+        noise[a] = max(noise[a], floor)
+        thr[a] = detect_ratio * noise[a] / sc
+        lag_lo[a] = ((gate[0] / c - t0[a]) * fs - ref) / dec
+        lag_hi[a] = ((gate[1] / c - t0[a]) * fs - ref) / dec
+    k, y0, k_e, y0_e, found_e, no_moveout = coarse_peaks(pw, thr, lag_lo, lag_hi, k_wrap, width, no_moveout_fraction)
+    d_s = np.empty((A, nc))
+    d_e = np.empty((A, nc))
+    st_s = np.zeros((A, nc))
+    st_e = np.zeros((A, nc))
+    snr = np.empty(A)
+    for a in range(A):
+        best = -np.inf
+        for i in range(nc):
+            ys, ye = y0[a, i] * sc, y0_e[a, i] * sc
+            best = max(best, ys)
+            d_s[a, i] = c * (t0[a] + (k[a, i] * dec + ref) / fs)
+            d_e[a, i] = c * (t0[a] + (k_e[a, i] * dec + ref) / fs)
+            r = ys / noise[a]
+            if r >= detect_ratio:
+                st_s[a, i] = r
+            r = ye / noise[a]
+            if found_e[a, i] and r >= detect_ratio:
+                st_e[a, i] = r
+        peak_amp = np.sqrt(best) / e2
+        snr[a] = 20 * np.log10(max(peak_amp, 1e-30) / np.sqrt(noise[a] / (2 * e2)))
+    return d_s, st_s, d_e, st_e, no_moveout, noise, snr
+
+
+@_kernel()
 def _circle_point(frame, l, r, psi, out):
     """out (3,) = c + l·u + r·(cos ψ·n1 + sin ψ·n2), frame (4, 3) = (c, u, n1, n2) of the linear array's axis."""
     cs, sn = np.cos(psi), np.sin(psi)
@@ -618,6 +713,57 @@ def span(w, margin):
 
 
 @_kernel()
+def phase_setup(w, amp, theta, cov, E, grow, gap, core_ratio, fs, c, pin_limit):
+    """The phase passes' element sets from the envelope fit (θ (A, p), cov (A, p, p), final weights w (A, n),
+    envelope amplitudes amp (A, n); E the n elements' table as ``predict_paths``): ``span`` (the used range
+    widened by ``grow``), the core (used elements within core_ratio of the strongest amplitude, their main
+    cluster bridging ``gap``) and pin (A,): every core element's predicted arrival SD (samples, from cov with
+    NaN as 0) ≤ pin_limit (the phase lattice is unambiguous)."""
+    A, n = w.shape
+    p = theta.shape[1]
+    sp = span(w, grow)
+    a_env = np.zeros((A, n))
+    core = np.zeros((A, n), np.bool_)
+    pin = np.ones(A, np.bool_)
+    C = np.empty((p, p))
+    J = np.empty(p)
+    for q in range(A):
+        mx = 0.0
+        for i in range(n):
+            if w[q, i] > 0:
+                a_env[q, i] = amp[q, i]
+            mx = max(mx, a_env[q, i])
+        for i in range(n):
+            core[q, i] = a_env[q, i] >= mx * core_ratio and w[q, i] > 0
+            if not core[q, i]:
+                a_env[q, i] = 0.0
+    mc = main_cluster(a_env, gap)
+    for q in range(A):
+        for r in range(p):
+            for t in range(p):
+                v = cov[q, r, t]
+                C[r, t] = 0.0 if np.isnan(v) else min(max(v, -1.7976931348623157e308), 1.7976931348623157e308)
+        for i in range(n):
+            core[q, i] = core[q, i] and mc[q, i]
+            if not core[q, i]:
+                continue
+            if p == 2:
+                d = max(np.sqrt(max((E[i, 0] - theta[q, 0]) ** 2 + max(theta[q, 1], 0.0), 1e-12)), 1e-9)
+                J[0], J[1] = (theta[q, 0] - E[i, 0]) / d, 0.5 / d
+            else:
+                x, y, z = theta[q, 0] - E[i, 0], theta[q, 1] - E[i, 1], theta[q, 2] - E[i, 2]
+                d = max(np.sqrt(max(x * x + y * y + z * z, 1e-12)), 1e-9)
+                J[0], J[1], J[2] = x / d, y / d, z / d
+            v = 0.0
+            for r in range(p):
+                for t in range(p):
+                    v += J[r] * C[r, t] * J[t]
+            if not np.sqrt(max(v, 0.0)) * fs / c <= pin_limit:
+                pin[q] = False
+    return sp, core, pin
+
+
+@_kernel()
 def mahalanobis2(diff, cov):
     """(A,) diffᵀ cov⁻¹ diff for diff (A, p) and cov (A, p, p) (Jacobi-scaled inverse); NaN where singular."""
     A, p = diff.shape
@@ -649,15 +795,23 @@ def _weight(amp, sig2, e2, d2, mm_per_sample, min_snr):
 
 
 @_kernel()
-def envelope_picks(env, s0, t0, d_pred, inside, ok, gate, geom, noise, e2, d2, min_snr):
+def _power(z, a, i, k):
+    """|z[a, i, k]|² in float32 (re² + im², as NumPy squares a complex64 window)."""
+    v = z[a, i, k]
+    return v.real * v.real + v.imag * v.imag
+
+
+@_kernel()
+def envelope_picks(z, s0, t0, d_pred, inside, ok, gate, geom, noise, e2, d2, min_snr):
     """Envelope picks of one array's elements around the predicted paths d_pred (A, n) mm.
 
-    env = |z|² (A, n, N) float32 on windows starting at samples s0 (A, n); per element the maximum within ±gate
-    of the predicted lag (lags 1 .. N − L − 1), refined by a parabola through log|z|² (float32 as the envelope).
+    z (A, n, N) complex64 analytic matched-filter output on windows starting at samples s0 (A, n); per element
+    the maximum of |z|² (float32) within ±gate of the predicted lag (lags 1 .. N − L − 1), refined by a parabola
+    through log|z|².
     geom = (c mm/s, fs Hz, template reference index, L template length); noise (A,) noise power of |z|;
     e2 = Σh², d2 = Σh'² (envelope); min_snr linear; ok (A,) False: weights 0. Returns the one-way path (A, n) mm
     (NaN where none), amplitude (A, n) (input units), usable (A, n) and the weight 1/σ_d² (A, n) mm⁻²."""
-    A, n, N = env.shape
+    A, n, N = z.shape
     c, fs, ref, L = geom[0], geom[1], geom[2], int(geom[3])
     hi = N - L - 1
     g = int(np.floor(gate + 0.5))
@@ -679,12 +833,14 @@ def envelope_picks(env, s0, t0, d_pred, inside, ok, gate, geom, noise, e2, d2, m
             for o in range(-g, g + 1):
                 k = k0 + o
                 if k >= 1 and k <= hi and abs(k - x) <= gate + 0.5:
-                    e = env[a, i, k]
+                    e = _power(z, a, i, k)
                     if jb < 0 or e > eb:
                         jb, eb = k, e
             if jb < 0:
                 continue
-            lm, l0, lp = np.log(max(env[a, i, jb - 1], tiny)), np.log(max(eb, tiny)), np.log(max(env[a, i, jb + 1], tiny))
+            lm = np.log(max(_power(z, a, i, jb - 1), tiny))
+            l0 = np.log(max(eb, tiny))
+            lp = np.log(max(_power(z, a, i, jb + 1), tiny))
             den = lm - 2 * l0 + lp
             frac = np.float32(0.0)
             if den < 0:
@@ -743,6 +899,103 @@ def phase_picks(z, s0, t0, d_pred, inside, ok, flip, geom, tab_phase, tab_delta,
             if ok[a]:
                 w[a, i] = _weight(pk, sig2, e2, d2, c / fs, min_snr)
     return dist, amp, usable, w
+
+
+@_kernel()
+def array_summary(amp, usable, noise, e2):
+    """One array's summary per acquisition from its element amplitudes amp (A, n) (usable (A, n)) and noise power
+    (A,): RMS amplitude over the usable elements (noise-debiased; NaN where none), the strongest one's SNR (dB;
+    NaN where none) and the per-sample noise σ."""
+    A, n = amp.shape
+    amplitude = np.full(A, np.nan)
+    snr = np.full(A, np.nan)
+    sig = np.empty(A)
+    for a in range(A):
+        sig[a] = np.sqrt(noise[a] / (2 * e2))
+        cnt, tot, peak = 0, 0.0, 0.0
+        for i in range(n):
+            if usable[a, i]:
+                cnt += 1
+                tot += amp[a, i] ** 2 - 2 * sig[a] ** 2 / e2
+                peak = max(peak, amp[a, i])
+        if cnt > 0:
+            amplitude[a] = np.sqrt(max(tot / cnt, 0.0))
+            snr[a] = 20 * np.log10(max(peak, 1e-30) / sig[a])
+    return amplitude, snr, sig
+
+
+@_kernel()
+def clipped(rf):
+    """(A,) whether acquisition a of the int16 channel data rf (A, n, S) reaches full scale (32767 or −32768)."""
+    A, n, S = rf.shape
+    out = np.zeros(A, np.bool_)
+    for a in range(A):
+        hi, lo = rf[a, 0, 0], rf[a, 0, 0]
+        for i in range(n):
+            for k in range(S):
+                v = rf[a, i, k]
+                hi = max(hi, v)
+                lo = min(lo, v)
+        out[a] = hi >= 32767 or lo <= -32768
+    return out
+
+
+@_kernel()
+def choose_arrival(a, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, tol_mm, d_e, pool_e, min_support,
+                   support_fraction):
+    """mapcal.acoustics.arrivals.choose per acquisition: between the hypothesis fitted to each channel's earliest
+    peak (e) and to its strongest (s), θ = (l, r²) (A, 2), ok (A,), inliers (A, nc) on the coarse elements at
+    coordinates a (nc,) mm. Returns take_e, competing, support, support_other, ambiguous (A,)."""
+    A, nc = inl_e.shape
+    take = np.zeros(A, np.bool_)
+    competing = np.zeros(A, np.bool_)
+    support = np.zeros(A, np.int64)
+    support_o = np.zeros(A, np.int64)
+    ambiguous = np.zeros(A, np.bool_)
+    for q in range(A):
+        ne, ns, nu = 0, 0, 0
+        diff, n_same = 0.0, 0
+        for i in range(nc):
+            ne += inl_e[q, i]
+            ns += inl_s[q, i]
+            if inl_e[q, i] or inl_s[q, i]:
+                de = np.sqrt(max((a[i] - theta_e[q, 0]) ** 2 + max(theta_e[q, 1], 0.0), 1e-12))
+                ds = np.sqrt(max((a[i] - theta_s[q, 0]) ** 2 + max(theta_s[q, 1], 0.0), 1e-12))
+                nu += 1
+                diff += de - ds
+                n_same += abs(de - ds) < tol_mm
+        nu = max(nu, 1)
+        diff /= nu
+        both = ok_e[q] and ok_s[q]
+        same = n_same >= 0.5 * nu
+        e_earlier = diff < 0
+        enough_e = ne >= max(min_support, support_fraction * ns)
+        enough_s = ns >= max(min_support, support_fraction * ne)
+        if both and not same:
+            t = enough_e if e_earlier else not enough_s
+        else:
+            t = ne >= ns if both else ok_e[q]
+        take[q] = t
+        competing[q] = both and not same and enough_e and enough_s
+        support[q] = ne if t else ns
+        support_o[q] = ns if t else ne
+        amb = (both and not same and e_earlier and not t) or support[q] < min_support
+        # an earlier detection inside the taken arrival's aperture that it does not explain
+        th = theta_e[q] if t else theta_s[q]
+        inl = inl_e[q] if t else inl_s[q]
+        n_in = 0
+        for i in range(nc):
+            n_in += inl[i]
+        seen = 0
+        for i in range(nc):
+            seen += inl[i]
+            inside = (seen > 0 and seen < n_in) or inl[i]
+            if inside and pool_e[q, i]:
+                d_taken = np.sqrt(max((a[i] - th[0]) ** 2 + max(th[1], 0.0), 1e-12))
+                if d_e[q, i] < d_taken - tol_mm:
+                    amb = True
+        ambiguous[q] = amb
+    return take, competing, support, support_o, ambiguous
 
 
 @_kernel()

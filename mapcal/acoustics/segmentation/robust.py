@@ -27,6 +27,6 @@ def _irls(model, theta, d_meas, w_model, cfg: SegmentationConfig, fixed_scale: b
     Returns θ, cov (A, p, p) (scaled by max(1, χ²/dof)), w (A, n) final weights, ok (A,)."""
     iterations = cfg.iterations if iterations is None else iterations
     idx = np.arange(d_meas.shape[1]) if idx is None else np.array(idx, np.int64)  # writable: one compiled signature
-    return kernels.irls(np.array(theta, float), np.asarray(d_meas, float), np.asarray(w_model, float), model.E, idx,
+    return kernels.irls(np.ascontiguousarray(theta, float), np.asarray(d_meas, float), np.asarray(w_model, float), model.E, idx,
                         int(iterations), float(cfg.huber_k), float(cfg.reject_sigmas), bool(fixed_scale),
                         -1 if g_index is None else int(g_index))
