@@ -34,8 +34,8 @@ def _ransac_line(line: _Line, idx, d_c, strength, cfg, stage: int, tol_mm, min_s
     u = _draws(cfg.seed, cfg.ransac_hypotheses, stage)
     return kernels.ransac_line_fit(line.a[idx], np.asarray(d_c, float), np.asarray(strength, float), u, min_score,
                                    cfg.min_range_mm, tol_mm, earliest, arrivals._MIN_SUPPORT,
-                                   arrivals._SUPPORT_FRACTION, line.E, np.array(idx, np.int64), float(cfg.huber_k),
-                                   float(cfg.reject_sigmas))
+                                   arrivals._SUPPORT_FRACTION, line.E, np.array(idx, np.int64), 4, float(cfg.huber_k),
+                                   float(cfg.reject_sigmas), True, 1)  # 4 fixed-scale iterations, r² >= 0
 
 
 def _ransac_circle(line: _Line, theta_line, elements, d_c, strength, tol_mm, n_cand: int = 8):

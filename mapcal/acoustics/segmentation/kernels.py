@@ -174,9 +174,43 @@ def inverse_small(M, p):
 
 
 @_kernel()
-def _median_sorted(v, m):
-    """Median of the first m entries of the sorted v (mean of the two middle ones)."""
-    return 0.5 * (v[(m - 1) // 2] + v[m // 2])
+def _kth(v, n, k):
+    """The k-th smallest of v[:n] (quickselect, Hoare partition; v reordered so that v[k:n] >= v[k]). Sorting
+    (np.sort, np.median) costs seconds more to compile."""
+    lo, hi = 0, n - 1
+    while lo < hi:
+        pivot = v[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while v[i] < pivot:
+                i += 1
+            while v[j] > pivot:
+                j -= 1
+            if i <= j:
+                v[i], v[j] = v[j], v[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    return v[k]
+
+
+@_kernel()
+def _middle(v, m):
+    """The two middle values of v[:m] (m ≥ 1; equal for odd m), v reordered (``_kth``)."""
+    h = m // 2
+    if m % 2 == 1:
+        x = _kth(v, m, h)
+        return x, x
+    a = _kth(v, m, h - 1)
+    b = v[h]
+    for i in range(h + 1, m):
+        b = min(b, v[i])
+    return a, b
 
 
 @_kernel()
@@ -223,8 +257,8 @@ def irls(theta0, d_meas, w_model, E, idx, iterations, huber_k, reject_sigmas, fi
                 if m > 0:
                     for j in range(m):
                         au[j] = abs(r[j] * sq[j])
-                    srt = np.sort(au[:m])
-                    scale = max(1.4826 * _median_sorted(srt, m), 1.0)
+                    lo, hi = _middle(au, m)
+                    scale = max(1.4826 * (0.5 * (lo + hi)), 1.0)
                 else:
                     scale = 1.4826
             for j in range(m):
@@ -372,13 +406,15 @@ def ransac_line(a, d_c, strength, u, min_score, min_range_mm, tol_mm, earliest, 
 
 @_kernel()
 def ransac_line_fit(a, d_c, strength, u, min_score, min_range_mm, tol_mm, earliest, min_support, support_fraction,
-                    E, idx, huber_k, reject_sigmas):
-    """``ransac_line``, then 4 fixed-scale Gauss-Newton iterations (``irls``) on each consensus set (the model's
-    elements idx (nc,) of the element table E (n, 1)); the refined θ where finite and the fit succeeded, else
-    the hypothesis. Returns θ (A, 2), ok (A,) (score ≥ min_score) and the consensus set (A, nc)."""
+                    E, idx, iterations, huber_k, reject_sigmas, fixed_scale, g_index):
+    """``ransac_line``, then ``irls`` on each consensus set (the model's elements idx (nc,) of the element table
+    E (n, 1); iterations .. g_index as ``irls``, passed in so that it compiles once for both callers); the refined
+    θ where finite and the fit succeeded, else the hypothesis. Returns θ (A, 2), ok (A,) (score ≥ min_score)
+    and the consensus set (A, nc)."""
     theta0, score, W = ransac_line(a, d_c, strength, u, min_score, min_range_mm, tol_mm, earliest, min_support,
                                    support_fraction)
-    theta1, _, _, ok1 = irls(theta0, d_c, W.astype(np.float64), E, idx, 4, huber_k, reject_sigmas, True, 1)
+    theta1, _, _, ok1 = irls(theta0, d_c, W.astype(np.float64), E, idx, iterations, huber_k, reject_sigmas,
+                             fixed_scale, g_index)
     A = theta0.shape[0]
     ok = np.empty(A, np.bool_)
     for q in range(A):
@@ -427,16 +463,23 @@ def noise_power(pw, stride):
     A, nc, m = pw.shape
     out = np.zeros(A)
     med = np.empty(nc)
+    buf = np.empty((m + stride - 1) // stride)
     ln2 = np.log(2.0)
     for a in range(A):
         n_live = 0
         for c in range(nc):
-            v = np.median(pw[a, c, ::stride])
+            q = 0
+            for k in range(0, m, stride):
+                buf[q] = pw[a, c, k]
+                q += 1
+            lo, hi = _middle(buf, q)
+            v = np.float64(np.float32(lo) + np.float32(hi)) / 2  # np.median of float32: the sum in float32
             if v > 0:
                 med[n_live] = v / ln2
                 n_live += 1
         if n_live:
-            out[a] = np.median(med[:n_live])
+            lo, hi = _middle(med, n_live)
+            out[a] = (lo + hi) / 2
     return out
 
 
