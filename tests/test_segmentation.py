@@ -326,3 +326,51 @@ def test_one_acquisition_at_a_time_gives_the_batch_result():
             np.testing.assert_array_equal(got, getattr(batch, key), err_msg=key)
         pos = other.position_mm() if other is not None else np.concatenate([s.position_mm() for s in singles])
         np.testing.assert_allclose(pos, batch.position_mm(), rtol=0, atol=1e-9)
+
+
+# ------------------------------------------------------------------------------------ compiled kernels
+def test_quickselect_medians_equal_numpy():
+    """The kernels' medians (quickselect, not sorting: cheaper to compile) are NumPy's, to the bit: the robust
+    noise level per acquisition (median over lags, then over channels) and the two middle values the fit's
+    scale takes, for even and odd counts, ties and the float32 powers the coarse stage has."""
+    from mapcal.acoustics.segmentation import kernels
+
+    rng = np.random.default_rng(3)
+    pw = rng.exponential(size=(3, 7, 41)).astype(np.float32)
+    pw[1, 2] = 0.0  # a dead channel does not count
+    pw[2, :, ::2] = np.float32(1.5)  # ties
+    want = []
+    for a in range(3):
+        med = [np.median(pw[a, c, ::4]) / np.log(2.0) for c in range(7)]
+        want.append(np.median([m for m in med if m > 0]))
+    np.testing.assert_array_equal(kernels.noise_power(pw, 4), want)
+    for n in (1, 2, 5, 8, 33):
+        v = rng.normal(size=n).round(1)  # rounded: ties
+        lo, hi = kernels._middle(v.copy(), n)
+        assert 0.5 * (lo + hi) == np.median(v)
+
+
+def test_retry_reuses_the_subsets_coarse_powers():
+    """The retry on every element takes the subset's coarse matched-filter powers from the first pass instead of
+    recomputing them: its coarse picks equal a fresh full computation's, with feed-through zeroed in the first."""
+    from mapcal.acoustics.segmentation.channels import _Channels
+    from mapcal.acoustics.segmentation.template import _template
+
+    acoustics = {"impulse": "pzt", "feedthrough_counts": 3000.0, "image_sources": True}
+    cfg = config_from_dict({"acquisition": {"snr_db": 20.0}, "acoustics": acoustics})
+    cd = synthesize(np.array([[3.0, 12.0, 0.0], [-8.0, 45.0, 1.0]]), cfg, np.random.default_rng(2),
+                    source_axis_in_image=FACING_PROBE)
+    seg = SegmentationConfig()
+    tmpl = _template(None if cd.pulse is None else np.asarray(cd.pulse, float).tobytes(), cd.f0, cd.fs,
+                     seg.fractional_bandwidth)
+    t0 = np.broadcast_to(np.asarray(cd.t0, float), (2,)).astype(float)
+    sub = _Channels(128, tmpl, cd.fs, cd.rf.shape[2], cd.sos * 1e3, seg, 200.0, 32)
+    full = _Channels(128, tmpl, cd.fs, cd.rf.shape[2], cd.sos * 1e3, seg, 200.0, 128)
+    sub.keep_raw = True
+    sub.detect(cd.rf, t0)
+    assert sub.earliest[2].any()  # the feed-through was found and zeroed in the subset's powers
+    fresh = full.detect(cd.rf, t0)
+    fresh_e = full.earliest
+    reused = full.detect(cd.rf, t0, (sub.raw_power, sub.coarse_idx))
+    for a, b in zip(fresh + fresh_e, reused + full.earliest):
+        np.testing.assert_array_equal(a, b)

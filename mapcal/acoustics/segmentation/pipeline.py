@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import functools
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -98,7 +98,7 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
         sl = slice(i0, min(A, i0 + cfg.chunk))  # a view, not a copy
         parts.append(_segment_chunk(lin, line, rf[sl], t0[sl], cfg, cvx, None if rf2 is None else rf2[sl], el2,
                                     lin_f, full_cfg))
-    r = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    r = parts[0] if len(parts) == 1 else {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     res = _assemble(line, r)
     pulse_check.apply(res, rf, t0, fs, c, tmpl, pulse is not None, f0, cfg)  # sets PULSE_MISMATCH (pulse_check.py)
     return res

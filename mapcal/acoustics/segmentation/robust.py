@@ -3,6 +3,8 @@ stage uses (both compiled: kernels)."""
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from mapcal.config import SegmentationConfig
@@ -17,6 +19,12 @@ def _main_cluster(w: np.ndarray, gap: int) -> np.ndarray:
     return kernels.main_cluster(np.asarray(w, float), int(gap))
 
 
+@functools.lru_cache(maxsize=8)
+def _columns(n: int) -> np.ndarray:
+    """Element indices 0 .. n−1 (int64, writable: the compiled fit has one signature; never written to)."""
+    return np.arange(n, dtype=np.int64)
+
+
 def _irls(model, theta, d_meas, w_model, cfg: SegmentationConfig, fixed_scale: bool = False, g_index=None,
           iterations: int | None = None, idx=None):
     """Batched robust Gauss-Newton (Huber, then rejection beyond ``reject_sigmas`` in the last two iterations;
@@ -26,7 +34,7 @@ def _irls(model, theta, d_meas, w_model, cfg: SegmentationConfig, fixed_scale: b
     of the n columns (default all). ``g_index``: a parameter kept >= 0. Only used columns are computed.
     Returns θ, cov (A, p, p) (scaled by max(1, χ²/dof)), w (A, n) final weights, ok (A,)."""
     iterations = cfg.iterations if iterations is None else iterations
-    idx = np.arange(d_meas.shape[1]) if idx is None else np.array(idx, np.int64)  # writable: one compiled signature
-    return kernels.irls(np.ascontiguousarray(theta, float), np.asarray(d_meas, float), np.asarray(w_model, float), model.E, idx,
-                        int(iterations), float(cfg.huber_k), float(cfg.reject_sigmas), bool(fixed_scale),
+    idx = _columns(d_meas.shape[1]) if idx is None else np.array(idx, np.int64)  # writable: one compiled signature
+    return kernels.irls(np.ascontiguousarray(theta, float), np.asarray(d_meas, float), np.asarray(w_model, float),
+                        model.E, idx, int(iterations), float(cfg.huber_k), float(cfg.reject_sigmas), bool(fixed_scale),
                         -1 if g_index is None else int(g_index))
