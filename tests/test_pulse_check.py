@@ -17,7 +17,6 @@ import pytest
 
 from envs.acoustics import amplitude_model, received_pulse, synthesize
 from mapcal.acoustics import arrivals
-from mapcal.acoustics.channel_data import ChannelData
 from mapcal.acoustics.segmentation import SegmentationConfig, pulse_check, segment
 from mapcal.cli import main
 from mapcal.config import config_from_dict

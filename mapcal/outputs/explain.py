@@ -46,7 +46,7 @@ def explain(data, index: int, settings, path) -> str:
               extent=[-0.5, rf.shape[0] - 0.5, d_axis[-1], d_axis[0]])
     el = np.arange(rf.shape[0])
     lines = []
-    for k, rec in enumerate(lin[-1:] if lin else []):
+    for rec in lin[-1:] if lin else []:
         ci = rec["coarse_idx"]
         pe, ps = rec["pool_earliest"][0], rec["pool_strongest"][0]
         ax.plot(ci[ps], rec["d_strongest"][0][ps], "x", color="tab:red", ms=7, label="strongest peak per channel")
