@@ -25,6 +25,13 @@ def _line(elements_bytes: bytes) -> _Line:
     return _Line(np.frombuffer(elements_bytes, dtype=float).reshape(-1, 3))
 
 
+@functools.lru_cache(maxsize=1)
+def _default_config() -> SegmentationConfig:
+    """The default settings (built once: validating a pydantic model costs more than segmenting's glue).
+    Read-only by convention."""
+    return SegmentationConfig()
+
+
 def _get(cd, key):
     if isinstance(cd, Mapping):
         return cd.get(key)
@@ -61,7 +68,7 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
     Linear array: lateral_mm and range_mm. Bi-plane (rf2 present and both arrays see the source): the 3-D
     position (lateral, axial, elevation). ok False (positions NaN) where no arrival is found. InputError for bad
     input."""
-    cfg = config or SegmentationConfig()
+    cfg = config or _default_config()
     _validate(channel_data)
     rf = _native(np.asarray(_get(channel_data, "rf")))
     A = rf.shape[0]
@@ -78,10 +85,10 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
     el2 = None if rf2 is None else np.asarray(_get(channel_data, "elements2_mm"), float)
     rf2 = None if rf2 is None else _native(np.asarray(rf2))
 
-    def processors(c_cfg):
+    def processors(c_cfg, linear_only=False):
         lin = _Channels(line.n, tmpl, fs, rf.shape[2], c, c_cfg, np.hypot(cfg.max_range_mm, 2 * half),
                         c_cfg.coarse_elements)
-        if rf2 is None:
+        if rf2 is None or linear_only:
             return lin, None
         far = float(np.max(np.linalg.norm(el2 - line.centre, axis=1)))
         return lin, _Channels(el2.shape[0], tmpl, fs, rf2.shape[2], c, c_cfg, cfg.max_range_mm + far + half,
@@ -92,7 +99,7 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
     # aperture at short range or a weak signal can leave too few detections in the subset)
     full_cfg = cfg.model_copy(update={"coarse_elements": line.n})
     retry = cfg.retry_all_elements and lin.coarse_idx.size < line.n
-    lin_f = processors(full_cfg)[0] if retry else None
+    lin_f = processors(full_cfg, True)[0] if retry else None
     parts = []
     for i0 in range(0, A, cfg.chunk):
         sl = slice(i0, min(A, i0 + cfg.chunk))  # a view, not a copy
