@@ -147,23 +147,29 @@ class _Channels:
         inside = finite & (kp >= 1) & (kp <= N - tmpl.length - 1)
         return z, s0, kp, inside
 
-    def pick_envelope(self, z, s0, t0, d_pred, inside, gate: float, noise, min_snr_db: float, ok):
-        """Per element: the envelope maximum within ±gate samples of the predicted path d_pred (A, n) mm (windows
-        ``z`` from ``windows`` starting at s0), refined by a parabola through log|z|² (exact for a Gaussian
-        envelope). Returns the one-way path (A, n) mm, amplitude (input units), usable, and the weight 1/σ_d²
-        (mm⁻², envelope-delay CRLB; 0 below ``min_snr_db`` matched-filter SNR or where ok (A,) is False)."""
+    def pick_envelope(self, z, s0, t0, theta, E, inside, gate: float, noise, min_snr_db: float, ok, w_prev=None,
+                      grow: int = 0, gap: int = 0):
+        """Per element: the envelope maximum within ±gate samples of the path predicted by θ (A, p) to the
+        elements E (windows ``z`` from ``windows`` starting at s0), refined by a parabola through log|z|² (exact
+        for a Gaussian envelope). Returns the one-way path (A, n) mm, amplitude (input units), usable, and the
+        weight 1/σ_d² (mm⁻², envelope-delay CRLB; 0 below ``min_snr_db`` matched-filter SNR or where ok (A,) is
+        False). With w_prev (A, n): weights only on the main cluster (bridging ``gap``) inside w_prev's used
+        range widened by ``grow`` (``kernels.envelope_pass``)."""
         tmpl = self.tmpl
-        return kernels.envelope_picks(z, s0, t0, np.asarray(d_pred, float), inside, ok, float(gate), self.geom,
-                                      noise, tmpl.e2, tmpl.d2_env, 10 ** (min_snr_db / 20))
+        masked = w_prev is not None
+        return kernels.envelope_pass(z, s0, t0, np.ascontiguousarray(theta, float), E, inside, ok, float(gate),
+                                     self.geom, noise, tmpl.e2, tmpl.d2_env, 10 ** (min_snr_db / 20),
+                                     np.asarray(w_prev if masked else inside, float), int(grow), int(gap), masked)
 
-    def pick_phase(self, z, s0, t0, d_pred, inside, flip: bool, noise, min_snr_db: float, ok):
-        """Per element: the path from the carrier phase at the lag nearest the predicted path d_pred (A, n) mm (the
-        fitted arrival), an inverted pulse (phase + π) allowed when nearer if ``flip``; amplitude, usable and
-        weight as ``pick_envelope`` (phase-delay CRLB)."""
+    def pick_phase(self, z, s0, t0, theta, E, inside, flip: bool, noise, min_snr_db: float, ok, keep, gap: int):
+        """Per element: the path from the carrier phase at the lag nearest the path predicted by θ (A, p) to the
+        elements E (the fitted arrival), an inverted pulse (phase + π) allowed when nearer if ``flip``; amplitude,
+        usable and weight as ``pick_envelope`` (phase-delay CRLB), the weights only on the elements ``keep``
+        (A, n) and their main cluster bridging ``gap`` (``kernels.phase_pass``)."""
         tmpl = self.tmpl
-        return kernels.phase_picks(z, s0, t0, np.asarray(d_pred, float), inside, ok, flip, self.geom,
-                                   tmpl.tab_phase, tmpl.tab_delta, tmpl.tab_mag, noise, tmpl.e2, tmpl.d2,
-                                   10 ** (min_snr_db / 20))
+        return kernels.phase_pass(z, s0, t0, np.ascontiguousarray(theta, float), E, inside, ok, flip, self.geom,
+                                  tmpl.tab_phase, tmpl.tab_delta, tmpl.tab_mag, noise, tmpl.e2, tmpl.d2,
+                                  10 ** (min_snr_db / 20), keep, int(gap))
 
     def summary(self, amp, usable, noise):
         """Array amplitude (RMS over elements, noise-debiased), strongest channel's SNR (dB), noise σ (A,) each

@@ -90,7 +90,9 @@ class _ArrayFit:
         # 1. wide gate around the coarse prediction: envelope maxima, RANSAC on all picks, robust fit
         d0 = self.predict(theta0)
         z, s0, kp, inside = ch.windows(self.rf, t0, d0)
-        d, amp, usable, w = ch.pick_envelope(z, s0, t0, d0, inside, cfg.gate_samples, noise, cfg.element_snr_db, ok0)
+        E = np.ascontiguousarray(self.model.E[-n:])  # the n elements of this array (predictions: self.predict)
+        d, amp, usable, w = ch.pick_envelope(z, s0, t0, theta0, E, inside, cfg.gate_samples, noise,
+                                             cfg.element_snr_db, ok0)
         theta_r, ok_r, inl = self.ransac(d, w)
         w = w * _main_cluster(w * inl, cfg.aperture_gap)
         theta1, _, w1, ok1 = self._fit(theta_r, d, w)
@@ -105,9 +107,8 @@ class _ArrayFit:
         #    aperture grows as the fit improves)
         theta2, w2, ok2 = theta1, w1, ok1
         for _ in range(2):
-            d_env, amp, usable, w = ch.pick_envelope(z, s0, t0, self.predict(theta2), inside,
-                                                     cfg.narrow_gate_samples, noise, cfg.narrow_snr_db, ok1)
-            w = w * _main_cluster(w * _span(w2, cfg.aperture_grow), cfg.aperture_gap)
+            d_env, amp, usable, w = ch.pick_envelope(z, s0, t0, theta2, E, inside, cfg.narrow_gate_samples, noise,
+                                                     cfg.narrow_snr_db, ok1, w2, cfg.aperture_grow, cfg.aperture_gap)
             theta2, cov2, w2, ok2 = self._fit(theta2, d_env, w, iterations=min(cfg.iterations, 3))
             ok2 &= ok1
         # 4. phase passes: every element read at the fitted arrival (carrier phase), refit. The first pass reads
@@ -119,16 +120,15 @@ class _ArrayFit:
             # core: the strongest elements' main cluster (arrivals: it bridges dead/weak elements); the phase
             # lattice is unambiguous only if the envelope fit predicts each core arrival to a fraction of a
             # period (phase_pin_periods; kernels.phase_setup)
-            span, core, pin = kernels.phase_setup(w2, amp, np.ascontiguousarray(theta2, float), cov2,
-                                                  np.ascontiguousarray(self.model.E[-n:]), int(cfg.aperture_grow),
+            span, core, pin = kernels.phase_setup(w2, amp, np.ascontiguousarray(theta2, float), cov2, E,
+                                                  int(cfg.aperture_grow),
                                                   int(cfg.aperture_gap), 10 ** (-cfg.core_db / 20), ch.fs, ch.c,
                                                   cfg.phase_pin_periods / ch.tmpl.f_bar)
             for i in range(cfg.phase_passes):
                 first = i == 0 and cfg.phase_passes > 1
-                d, amp_p, us_p, w3 = ch.pick_phase(z, s0, t0, self.predict(theta), inside,
-                                                   cfg.polarity_flip and not first, noise, cfg.phase_snr_db, ok2)
-                w3 = w3 * (core if first else span)
-                w3 = w3 * _main_cluster(w3, cfg.aperture_gap)
+                d, amp_p, us_p, w3 = ch.pick_phase(z, s0, t0, theta, E, inside, cfg.polarity_flip and not first,
+                                                   noise, cfg.phase_snr_db, ok2, core if first else span,
+                                                   cfg.aperture_gap)
                 theta, cov, wf, ok3 = self._fit(theta, d, w3, iterations=min(cfg.iterations, 3))
             # a phase fit that disagrees with the (unambiguous) envelope fit has slipped cycles: keep the latter
             env = ~_consistent(theta, theta2, cov2, cfg.consistency_sigmas) | ~ok3 | ~pin

@@ -945,6 +945,50 @@ def phase_picks(z, s0, t0, d_pred, inside, ok, flip, geom, tab_phase, tab_delta,
 
 
 @_kernel()
+def envelope_pass(z, s0, t0, theta, E, inside, ok, gate, geom, noise, e2, d2, min_snr, w_prev, grow, gap, masked):
+    """``envelope_picks`` at the paths of θ (A, p) to the elements E (``predict_paths``); with ``masked`` the
+    weights are kept only on the main cluster (``main_cluster``, bridging ``gap``) of the elements inside the
+    used range of w_prev (A, n) widened by ``grow`` (``span``). Returns as ``envelope_picks``."""
+    d_pred = predict_paths(theta, E)
+    dist, amp, usable, w = envelope_picks(z, s0, t0, d_pred, inside, ok, gate, geom, noise, e2, d2, min_snr)
+    if masked:
+        sp = span(w_prev, grow)
+        A, n = w.shape
+        wm = np.empty((A, n))
+        for a in range(A):
+            for i in range(n):
+                wm[a, i] = w[a, i] if sp[a, i] else 0.0
+        mc = main_cluster(wm, gap)
+        for a in range(A):
+            for i in range(n):
+                if not mc[a, i]:
+                    w[a, i] = 0.0
+    return dist, amp, usable, w
+
+
+@_kernel()
+def phase_pass(z, s0, t0, theta, E, inside, ok, flip, geom, tab_phase, tab_delta, tab_mag, noise, e2, d2, min_snr,
+               keep, gap):
+    """``phase_picks`` at the paths of θ (A, p) to the elements E (``predict_paths``), the weights kept only on
+    the elements ``keep`` (A, n) and then on their main cluster (``main_cluster``, bridging ``gap``). Returns as
+    ``phase_picks``."""
+    d_pred = predict_paths(theta, E)
+    dist, amp, usable, w = phase_picks(z, s0, t0, d_pred, inside, ok, flip, geom, tab_phase, tab_delta, tab_mag,
+                                       noise, e2, d2, min_snr)
+    A, n = w.shape
+    for a in range(A):
+        for i in range(n):
+            if not keep[a, i]:
+                w[a, i] = 0.0
+    mc = main_cluster(w, gap)
+    for a in range(A):
+        for i in range(n):
+            if not mc[a, i]:
+                w[a, i] = 0.0
+    return dist, amp, usable, w
+
+
+@_kernel()
 def array_summary(amp, usable, noise, e2):
     """One array's summary per acquisition from its element amplitudes amp (A, n) (usable (A, n)) and noise power
     (A,): RMS amplitude over the usable elements (noise-debiased; NaN where none), the strongest one's SNR (dB;
