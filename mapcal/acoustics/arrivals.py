@@ -41,15 +41,6 @@ def flag_text(q: int) -> str:
     return "+".join(name for bit, name in FLAG_NAMES.items() if int(q) & bit)
 
 
-def noise_power(pw: np.ndarray) -> np.ndarray:
-    """(A,) per-lag noise power of |z|² (A, nc, m): median over lags / ln 2 (exact for complex Gaussian noise, and
-    robust to the few lags that hold arrivals, echoes and feed-through), median over the live channels (compiled:
-    mapcal.acoustics.segmentation.kernels.noise_power; every 4th lag: 4x cheaper, as good)."""
-    from mapcal.acoustics.segmentation import kernels  # noqa: PLC0415 (the segmentation package imports this module)
-
-    return kernels.noise_power(np.ascontiguousarray(pw), 4)
-
-
 @dataclass
 class Choice:
     """The coarse hypothesis taken per acquisition and the one it beat: θ = (l, r²) (A, 2), ok (A,),

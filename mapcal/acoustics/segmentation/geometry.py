@@ -45,10 +45,6 @@ class _Line:
         d2 = (a - theta[..., :1]) ** 2 + np.maximum(theta[..., 1:2], 0.0)
         return np.sqrt(np.maximum(d2, 1e-12))
 
-    def jacobian(self, theta: np.ndarray, d: np.ndarray, idx=None) -> np.ndarray:
-        a = self.a if idx is None else self.a[idx]
-        return np.stack([(theta[..., :1] - a) / d, 0.5 / d], axis=-1)
-
     def point(self, l, r, psi) -> np.ndarray:
         l, r, psi = (np.asarray(v, float)[..., None] for v in (l, r, psi))
         return self.centre + l * self.u + r * (np.cos(psi) * self.n1 + np.sin(psi) * self.n2)
@@ -75,7 +71,3 @@ class _Points:
         e = self.elements if idx is None else self.elements[idx]
         diff = theta[..., None, :] - e
         return np.sqrt(np.maximum(np.sum(diff * diff, axis=-1), 1e-12))
-
-    def jacobian(self, theta: np.ndarray, d: np.ndarray, idx=None) -> np.ndarray:
-        e = self.elements if idx is None else self.elements[idx]
-        return (theta[..., None, :] - e) / d[..., None]

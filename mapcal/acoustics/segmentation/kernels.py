@@ -1,7 +1,9 @@
-"""Compiled (numba) kernels for the per-acquisition small-system work: the robust Gauss-Newton fit of one-way
-paths, RANSAC hypothesis scoring, envelope picks and the robust noise level. Each loops over acquisitions in
+"""Compiled (numba) kernels for the per-acquisition work between the FFTs: the coarse stage (noise level,
+no-moveout removal, picks), the arrival choice, RANSAC with its fit, the fine envelope and phase passes (picks with
+their aperture masks), the robust Gauss-Newton fit of one-way paths, summaries. Each loops over acquisitions in
 compiled code, so one acquisition costs what its share of a batch costs (issue 16: one at a time as fast as in
-batches).
+batches). A kernel that calls another is compiled with it (its cache entry holds both): fusing saves Python
+calls per acquisition and costs compile time once.
 
 Shapes: A acquisitions, n elements (columns), p parameters (2: the linear array's θ = (l, r²), mm and mm²;
 3: a 3-D position s, mm). Distances mm. Compiled on first use and cached on disk (numba's ``cache=True``:
