@@ -420,6 +420,8 @@ class SegmentationConfig(Section):
     phase_passes: int = Field(2, ge=1, le=10, description="re-reads at the fitted arrival after the envelope fit")
     phase_snr_db: float = Field(10.0, ge=0, le=60, description="matched-filter SNR for an element's phase read")
     core_db: float = Field(6.0, gt=0, le=40, description="first phase pass: elements within this of the strongest")
+    core_gap: int = Field(1, ge=0, le=64, description="first phase pass: elements below core_db bridged in the core "
+                          "(a dead or weak channel; not a directivity null)")
     polarity_flip: bool = Field(True, description="later phase passes accept inverted (side-lobe) pulses")
     phase_pin_periods: float = Field(0.25, gt=0, le=1, description="max envelope-fit arrival SD (periods) for phase")
     consistency_sigmas: float = Field(4.0, gt=0, le=100, description="phase fit must agree with the envelope fit")

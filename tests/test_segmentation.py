@@ -81,6 +81,19 @@ def test_errors_are_close_to_the_cramer_rao_bound():
     assert 0.6 < np.median(r.sd_lateral_mm) / rmse_lat < 1.6
 
 
+@pytest.mark.parametrize("snr_db, lateral_mm, range_mm", [(15.0, 0.100, 0.008), (20.0, 0.035, 0.004)])
+def test_side_lobes_beyond_a_directivity_null_stay_out_of_the_phase_core(snr_db, lateral_mm, range_mm):
+    # 15 mm range, 2 mm out of plane: beyond a null a few elements come back within core_db of the strongest
+    # with inverted pulses; read upright by the first phase pass they are half a period off and slipped the
+    # lateral position by up to 0.35 mm (the core bridged 3 elements; it bridges a dead or weak one: core_gap)
+    p = FOV[7]
+    cd, _, src = draws(p, snr_db, 24, seed=7000 + int(snr_db))
+    r = segment(cd)
+    assert r.ok.all()
+    assert np.max(np.abs(r.lateral_mm - p[0])) < lateral_mm
+    assert np.max(np.abs(r.range_mm - np.hypot(p[1], p[2]))) < range_mm
+
+
 def test_crlb_scales_with_amplitude_and_grows_with_range():
     el = np.c_[(np.arange(128) - 63.5) * 0.3, np.zeros(128), np.zeros(128)]
     src = np.array([[0.0, 20.0, 0.0], [0.0, 40.0, 0.0]])

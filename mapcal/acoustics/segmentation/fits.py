@@ -117,12 +117,13 @@ class _ArrayFit:
         theta, cov, wf, ok3, d = theta2, cov2, w2, ok2, d_env
         amp_p, us_p = amp, usable
         if cfg.subsample == "phase":
-            # core: the strongest elements' main cluster (arrivals: it bridges dead/weak elements); the phase
+            # core: the strongest elements' main cluster (arrivals: it bridges a dead or weak channel, core_gap,
+            # not a directivity null: the side-lobe elements beyond one slip the first pass's cycles); the phase
             # lattice is unambiguous only if the envelope fit predicts each core arrival to a fraction of a
             # period (phase_pin_periods; kernels.phase_setup)
             span, core, pin = kernels.phase_setup(w2, amp, np.ascontiguousarray(theta2, float), cov2, E,
                                                   int(cfg.aperture_grow),
-                                                  int(cfg.aperture_gap), 10 ** (-cfg.core_db / 20), ch.fs, ch.c,
+                                                  int(cfg.core_gap), 10 ** (-cfg.core_db / 20), ch.fs, ch.c,
                                                   cfg.phase_pin_periods / ch.tmpl.f_bar)
             for i in range(cfg.phase_passes):
                 first = i == 0 and cfg.phase_passes > 1
