@@ -58,22 +58,47 @@ def best_of(fn, repeats=3):
     return min(cpu), min(wall)
 
 
-def throughput(n=256):
+def one_vs_batch(cd, repeats=2):
+    """CPU time (s) per acquisition segmenting ChannelData ``cd`` one acquisition at a time and as one batch (best
+    of ``repeats``; the numba kernels compiled or loaded from their cache beforehand)."""
+    n = cd.n_acq
+    singles = [type(cd)(**{**cd.__dict__, "rf": cd.rf[i : i + 1], "rf2": cd.rf2[i : i + 1]}) for i in range(n)]
+    segment(singles[0])
+    cpu_1, _ = best_of(lambda: [segment(x) for x in singles], repeats)
+    cpu_b, _ = best_of(lambda: segment(cd), repeats)
+    return cpu_1 / n, cpu_b / n
+
+
+def throughput(n=256, n_single=64):
+    """Synthesis and segmentation throughput (one core); segmentation one acquisition at a time beside a batch of
+    ``n_single`` for clean data, configs/sim.toml's [acoustics] and all artefacts (+ image sources, shadowing)."""
+    import tomllib  # noqa: PLC0415
+
     cfg = config_from_dict({"acquisition": {"snr_db": 20.0}})
     rng = np.random.default_rng(0)
     src = np.c_[rng.uniform(-1, 1, n), rng.uniform(10, 60, n), rng.uniform(-1, 1, n)]
-    cd = synthesize(src[:8], cfg, rng, source_axis_in_image=FACING_PROBE)
-    segment(cd)  # warm-up
+    t0 = time.process_time()
+    segment(synthesize(src[:1], cfg, rng, source_axis_in_image=FACING_PROBE))  # first call: compile / load kernels
+    first_call_s = time.process_time() - t0
     cpu_s, wall_s = best_of(lambda: synthesize(src, cfg, np.random.default_rng(1), source_axis_in_image=FACING_PROBE))
     cd = synthesize(src, cfg, np.random.default_rng(1), source_axis_in_image=FACING_PROBE)
     holder = {}
     cpu_g, wall_g = best_of(lambda: holder.setdefault("r", segment(cd)))
     r = segment(cd)
+    art = tomllib.loads(SIM_TOML.read_text())["acoustics"]
+    single = {}
+    for name, acoustics in (("clean", {}), ("sim_toml", art), ("all", {**art, **ALL_ARTEFACTS})):
+        c = config_from_dict({"acquisition": {"snr_db": 20.0}, "acoustics": acoustics})
+        d = synthesize(src[:n_single], c, np.random.default_rng(1), source_axis_in_image=FACING_PROBE)
+        t1, tb = one_vs_batch(d)
+        single[name] = {"one_at_a_time_ms": 1e3 * t1, "one_at_a_time_acq_per_s": 1 / t1, "batch_ms": 1e3 * tb,
+                        "batch_acq_per_s": 1 / tb}
     return {
         "n_acquisitions": n, "arrays": "linear 128 + convex 128", "n_samples": int(cd.rf.shape[2]),
         "synthesis_acq_per_s": n / cpu_s, "synthesis_acq_per_s_wall": n / wall_s,
         "segmentation_acq_per_s": n / cpu_g, "segmentation_acq_per_s_wall": n / wall_g,
         "detected": float(r.ok.mean()), "bi_plane_3d": float(r.is3d.mean()),
+        "first_call_s": first_call_s, "one_at_a_time": single, "n_single": n_single,
     }
 
 
@@ -198,6 +223,46 @@ def amplitude_elevation(snrs, n):
     return rows
 
 
+SIM_TOML = Path(__file__).resolve().parents[1] / "configs" / "sim.toml"
+ALL_ARTEFACTS = {"image_sources": True, "shadow_tilt_deg": 8.0}  # beside sim.toml's: every artefact on
+
+
+def artefacts_bench(n_single: int, n_draws: int):
+    """Issue 16: one acquisition at a time beside batches, clean and with configs/sim.toml's [acoustics]; RMSE
+    against the bound at 20 dB with and without the artefacts (the bound of this probe's channel gains)."""
+    import tomllib  # noqa: PLC0415
+
+    from envs.artefacts import channel_properties  # noqa: PLC0415
+
+    art = tomllib.loads(SIM_TOML.read_text())["acoustics"]
+    rows = []
+    for name, acoustics in (("clean", {}), ("artefacts", art)):
+        cfg = config_from_dict({"acquisition": {"snr_db": 20.0}, "acoustics": acoustics})
+        rng = np.random.default_rng(0)
+        src = np.c_[rng.uniform(-1, 1, n_single), rng.uniform(10, 60, n_single), rng.uniform(-1, 1, n_single)]
+        cd = synthesize(src, cfg, np.random.default_rng(1), source_axis_in_image=FACING_PROBE)
+        cpu_1, cpu_b = (t * n_single for t in one_vs_batch(cd))
+        p = np.array([3.0, 35.0, 0.4])
+        base = config_from_dict({"acquisition": {"snr_db": 0.0}, "probe": {"biplane": False}})
+        am0 = amplitude_model(p[None], base, FACING_PROBE)
+        snr0 = 20 * np.log10(am0.linear.max() / am0.noise_sigma)
+        cfg2 = config_from_dict({"acquisition": {"snr_db": float(20.0 - snr0)}, "probe": {"biplane": False},
+                                 "acoustics": acoustics})
+        cd2 = synthesize(np.repeat(p[None], n_draws, 0), cfg2, np.random.default_rng(7), source_axis_in_image=FACING_PROBE)
+        r = segment(cd2)
+        am = amplitude_model(p[None], cfg2, FACING_PROBE)
+        gains = channel_properties(128, cfg2.acoustics, 0).gain if acoustics else 1.0
+        b = localisation_crlb(p, cd2.elements_mm, am.linear * gains, am.noise_sigma, fs=cd2.fs, sos=cd2.sos,
+                              pulse=cd2.pulse)
+        lat = np.sqrt(np.mean((r.lateral_mm[r.ok] - p[0]) ** 2))
+        rng_ = np.sqrt(np.mean((r.range_mm[r.ok] - np.hypot(p[1], p[2])) ** 2))
+        rows.append({"data": name, "one_at_a_time_acq_per_s": n_single / cpu_1, "batch_acq_per_s": n_single / cpu_b,
+                     "one_at_a_time_ms": 1e3 * cpu_1 / n_single, "detected_20db": float(r.ok.mean()),
+                     "lateral_rmse_um": 1e3 * lat, "lateral_crlb_um": 1e3 * b.sd_lateral_mm[0],
+                     "range_rmse_um": 1e3 * rng_, "range_crlb_um": 1e3 * b.sd_range_mm[0]})
+    return rows
+
+
 def fmt(v, nd=1):
     return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{nd}f}"
 
@@ -206,11 +271,38 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer draws (a smoke run)")
     ap.add_argument("--out", default="bench-out/acoustics.json")
+    ap.add_argument("--timing", nargs="*", default=[], metavar="LABEL=RUN/timing.json",
+                    help="rehearsals' time splits to print side by side (e.g. before=/tmp/r-before/timing.json)")
+    ap.add_argument("--only-artefacts", action="store_true", help="only the issue-16 section (artefacts, speed)")
     args = ap.parse_args(argv)
     q = args.quick
     snrs = [10.0, 15.0, 20.0, 25.0, 30.0, 40.0]
     t_start = time.perf_counter()
-    out = {"machine": {"python": platform.python_version(), "numpy": np.__version__, "cpu": platform.processor(),
+    art = artefacts_bench(16 if q else 64, 40 if q else 120)
+    print("one acquisition at a time beside a batch (both arrays, 2048 samples, one core CPU time; goal >= 500/s):")
+    print("  data      | one at a time acq/s (ms) | batch acq/s | 20 dB at (3, 35, 0.4): lateral RMSE / CRLB µm |"
+          " range RMSE / CRLB µm")
+    for r in art:
+        print(f"  {r['data']:9s} | {r['one_at_a_time_acq_per_s']:8.0f} ({r['one_at_a_time_ms']:5.1f})        |"
+              f" {r['batch_acq_per_s']:11.0f} | {r['lateral_rmse_um']:6.2f} / {r['lateral_crlb_um']:5.2f} "
+              f"({r['lateral_rmse_um'] / r['lateral_crlb_um']:.2f})                 | {r['range_rmse_um']:5.2f} / "
+              f"{r['range_crlb_um']:5.2f} ({r['range_rmse_um'] / r['range_crlb_um']:.2f})")
+    timings = {}
+    for item in args.timing:
+        label, _, path = item.partition("=")
+        import json  # noqa: PLC0415
+
+        timings[label] = json.loads(Path(path).read_text())
+    if timings:
+        keys = sorted({k for t in timings.values() for k in t}, key=lambda k: (k == "total", k))
+        print("\nrehearsal time split (s): " + " | ".join(timings))
+        for k in keys:
+            print(f"  {k:26s} " + " | ".join(f"{t.get(k, float('nan')):7.1f}" for t in timings.values()))
+    if args.only_artefacts:
+        atomic_write_json(args.out, {"artefacts": art, "rehearsal_timing": timings})
+        print(f"\nwrote {args.out}")
+        return 0
+    out = {"artefacts": art, "rehearsal_timing": timings, "machine": {"python": platform.python_version(), "numpy": np.__version__, "cpu": platform.processor(),
                        "threads": 1},
            "throughput": throughput(64 if q else 256)}
     tp = out["throughput"]
@@ -218,6 +310,10 @@ def main(argv=None):
     print(f"  synthesis    {tp['synthesis_acq_per_s']:7.0f} acq/s   (wall {tp['synthesis_acq_per_s_wall']:.0f})")
     print(f"  segmentation {tp['segmentation_acq_per_s']:7.0f} acq/s   (wall {tp['segmentation_acq_per_s_wall']:.0f})"
           f"   goal >= 500")
+    print(f"  first segment() call (numba kernels compiled or loaded from the cache): {tp['first_call_s']:.1f} s CPU")
+    for name, v in tp["one_at_a_time"].items():
+        print(f"  {name:9s} one at a time {v['one_at_a_time_acq_per_s']:5.0f} acq/s ({v['one_at_a_time_ms']:.2f} ms), "
+              f"batch of {tp['n_single']} {v['batch_acq_per_s']:5.0f} acq/s ({v['batch_ms']:.2f} ms)   goal >= 500 one at a time")
     out["localisation_linear"] = localisation(snrs, 6 if q else 24)
     print("\nlinear-array localisation over the field of view (RMSE over 10 positions × draws, detected only):")
     print("  SNR dB | detected | lateral RMSE / CRLB µm (ratio) | range RMSE / CRLB µm (ratio) | max lat / range µm")

@@ -81,6 +81,19 @@ def test_errors_are_close_to_the_cramer_rao_bound():
     assert 0.6 < np.median(r.sd_lateral_mm) / rmse_lat < 1.6
 
 
+@pytest.mark.parametrize("snr_db, lateral_mm, range_mm", [(15.0, 0.100, 0.008), (20.0, 0.035, 0.004)])
+def test_side_lobes_beyond_a_directivity_null_stay_out_of_the_phase_core(snr_db, lateral_mm, range_mm):
+    # 15 mm range, 2 mm out of plane: beyond a null a few elements come back within core_db of the strongest
+    # with inverted pulses; read upright by the first phase pass they are half a period off and slipped the
+    # lateral position by up to 0.35 mm (the core bridged 3 elements; it bridges a dead or weak one: core_gap)
+    p = FOV[7]
+    cd, _, src = draws(p, snr_db, 24, seed=7000 + int(snr_db))
+    r = segment(cd)
+    assert r.ok.all()
+    assert np.max(np.abs(r.lateral_mm - p[0])) < lateral_mm
+    assert np.max(np.abs(r.range_mm - np.hypot(p[1], p[2]))) < range_mm
+
+
 def test_crlb_scales_with_amplitude_and_grows_with_range():
     el = np.c_[(np.arange(128) - 63.5) * 0.3, np.zeros(128), np.zeros(128)]
     src = np.array([[0.0, 20.0, 0.0], [0.0, 40.0, 0.0]])
@@ -302,3 +315,75 @@ def test_elevation_from_amplitude_with_the_true_model():
     # an amplitude above the model's in-plane value reads as the midplane; unknown inputs give NaN
     e2 = elevation_from_amplitude([1e9, np.nan], [0.0, 0.0], [30.0, 30.0], model)
     assert e2.abs_elevation_mm[0] == 0.0 and np.isnan(e2.abs_elevation_mm[1])
+
+
+# ------------------------------------------------------------------------------------ one at a time == batch
+def test_one_acquisition_at_a_time_gives_the_batch_result():
+    """Each acquisition's RANSAC draws are its own (not a stream shared across the chunk), so segmenting one
+    acquisition at a time, in chunks or in one batch gives the same result. Few hypotheses and low SNR make the
+    draws matter; both arrays, with artefacts (dead elements, feed-through, echoes)."""
+    acoustics = {"impulse": "pzt", "reverberation": True, "image_sources": True, "shadow_tilt_deg": 8.0,
+                 "feedthrough_counts": 3000.0, "dead_elements": 2, "weak_elements": 2}
+    cfg = config_from_dict({"acquisition": {"snr_db": 20.0}, "acoustics": acoustics})
+    src = np.c_[np.linspace(-12, 12, 16), np.linspace(10, 60, 16), np.tile([0.0, 1.0, -1.5, 0.5], 4)]
+    cd = synthesize(src, cfg, np.random.default_rng(5), source_axis_in_image=FACING_PROBE)
+    seg = SegmentationConfig(ransac_hypotheses=8)
+    batch = segment(cd, seg)
+    chunks = segment(cd, seg.model_copy(update={"chunk": 5}))
+    singles = [segment(ChannelData(**{**cd.__dict__, "rf": cd.rf[i : i + 1], "rf2": cd.rf2[i : i + 1]}), seg)
+               for i in range(cd.n_acq)]
+    assert batch.ok.sum() >= 8  # enough found acquisitions for the comparison to mean something
+    for other in [chunks] + [None]:
+        for key in ("ok", "is3d", "quality", "n_elements"):
+            got = getattr(other, key) if other is not None else np.concatenate([getattr(s, key) for s in singles])
+            np.testing.assert_array_equal(got, getattr(batch, key), err_msg=key)
+        pos = other.position_mm() if other is not None else np.concatenate([s.position_mm() for s in singles])
+        np.testing.assert_allclose(pos, batch.position_mm(), rtol=0, atol=1e-9)
+
+
+# ------------------------------------------------------------------------------------ compiled kernels
+def test_quickselect_medians_equal_numpy():
+    """The kernels' medians (quickselect, not sorting: cheaper to compile) are NumPy's, to the bit: the robust
+    noise level per acquisition (median over lags, then over channels) and the two middle values the fit's
+    scale takes, for even and odd counts, ties and the float32 powers the coarse stage has."""
+    from mapcal.acoustics.segmentation import kernels
+
+    rng = np.random.default_rng(3)
+    pw = rng.exponential(size=(3, 7, 41)).astype(np.float32)
+    pw[1, 2] = 0.0  # a dead channel does not count
+    pw[2, :, ::2] = np.float32(1.5)  # ties
+    want = []
+    for a in range(3):
+        med = [np.median(pw[a, c, ::4]) / np.log(2.0) for c in range(7)]
+        want.append(np.median([m for m in med if m > 0]))
+    np.testing.assert_array_equal(kernels.noise_power(pw, 4), want)
+    for n in (1, 2, 5, 8, 33):
+        v = rng.normal(size=n).round(1)  # rounded: ties
+        lo, hi = kernels._middle(v.copy(), n)
+        assert 0.5 * (lo + hi) == np.median(v)
+
+
+def test_retry_reuses_the_subsets_coarse_powers():
+    """The retry on every element takes the subset's coarse matched-filter powers from the first pass instead of
+    recomputing them: its coarse picks equal a fresh full computation's, with feed-through zeroed in the first."""
+    from mapcal.acoustics.segmentation.channels import _Channels
+    from mapcal.acoustics.segmentation.template import _template
+
+    acoustics = {"impulse": "pzt", "feedthrough_counts": 3000.0, "image_sources": True}
+    cfg = config_from_dict({"acquisition": {"snr_db": 20.0}, "acoustics": acoustics})
+    cd = synthesize(np.array([[3.0, 12.0, 0.0], [-8.0, 45.0, 1.0]]), cfg, np.random.default_rng(2),
+                    source_axis_in_image=FACING_PROBE)
+    seg = SegmentationConfig()
+    tmpl = _template(None if cd.pulse is None else np.asarray(cd.pulse, float).tobytes(), cd.f0, cd.fs,
+                     seg.fractional_bandwidth)
+    t0 = np.broadcast_to(np.asarray(cd.t0, float), (2,)).astype(float)
+    sub = _Channels(128, tmpl, cd.fs, cd.rf.shape[2], cd.sos * 1e3, seg, 200.0, 32)
+    full = _Channels(128, tmpl, cd.fs, cd.rf.shape[2], cd.sos * 1e3, seg, 200.0, 128)
+    sub.keep_raw = True
+    sub.detect(cd.rf, t0)
+    assert sub.earliest[2].any()  # the feed-through was found and zeroed in the subset's powers
+    fresh = full.detect(cd.rf, t0)
+    fresh_e = full.earliest
+    reused = full.detect(cd.rf, t0, (sub.raw_power, sub.coarse_idx))
+    for a, b in zip(fresh + fresh_e, reused + full.earliest):
+        np.testing.assert_array_equal(a, b)

@@ -7,6 +7,12 @@ import numpy as np
 from mapcal.errors import InputError
 
 
+def _kernels():
+    from . import kernels  # noqa: PLC0415 (compiled: imported on the first fit, not with the package)
+
+    return kernels
+
+
 class _Line:
     """The linear array's axis: centre c, unit direction u (increasing element index) and the perpendicular
     frame n1 (towards +y), n2 = u × n1. A source is s = c + l·u + r·(cos ψ·n1 + sin ψ·n2); the array measures
@@ -28,15 +34,16 @@ class _Line:
         self.u, self.n1, self.n2 = u, n1, np.cross(u, n1)
         self.a = (e - self.centre) @ u
         self.n = e.shape[0]
+        self.E = np.ascontiguousarray(self.a[:, None])  # the compiled fit's element table (n, 1)
+        self.frame = np.stack([self.centre, u, n1, self.n2])  # (4, 3) for the compiled kernels
 
     def predict(self, theta: np.ndarray, idx=None) -> np.ndarray:
+        """One-way paths (…, n) mm of θ (…, 2) to the elements (idx: those)."""
+        if idx is None and np.ndim(theta) == 2:
+            return _kernels().predict_paths(np.ascontiguousarray(theta, float), self.E)
         a = self.a if idx is None else self.a[idx]
         d2 = (a - theta[..., :1]) ** 2 + np.maximum(theta[..., 1:2], 0.0)
         return np.sqrt(np.maximum(d2, 1e-12))
-
-    def jacobian(self, theta: np.ndarray, d: np.ndarray, idx=None) -> np.ndarray:
-        a = self.a if idx is None else self.a[idx]
-        return np.stack([(theta[..., :1] - a) / d, 0.5 / d], axis=-1)
 
     def point(self, l, r, psi) -> np.ndarray:
         l, r, psi = (np.asarray(v, float)[..., None] for v in (l, r, psi))
@@ -55,12 +62,12 @@ class _Points:
     def __init__(self, elements: np.ndarray):
         self.elements = np.asarray(elements, float)
         self.n = self.elements.shape[0]
+        self.E = np.ascontiguousarray(self.elements)  # the compiled fit's element table (n, 3)
 
     def predict(self, theta: np.ndarray, idx=None) -> np.ndarray:
+        """One-way paths (…, n) mm of s (…, 3) to the elements (idx: those)."""
+        if idx is None and np.ndim(theta) == 2:
+            return _kernels().predict_paths(np.ascontiguousarray(theta, float), self.E)
         e = self.elements if idx is None else self.elements[idx]
         diff = theta[..., None, :] - e
         return np.sqrt(np.maximum(np.sum(diff * diff, axis=-1), 1e-12))
-
-    def jacobian(self, theta: np.ndarray, d: np.ndarray, idx=None) -> np.ndarray:
-        e = self.elements if idx is None else self.elements[idx]
-        return (theta[..., None, :] - e) / d[..., None]

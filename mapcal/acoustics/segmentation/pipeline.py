@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Mapping
+import functools
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -12,14 +13,36 @@ from mapcal.errors import InputError
 from .channels import _Channels
 from .fits import _segment_chunk
 from .geometry import _Line
+from . import pulse_check
 from .results import ArrayArrivals, SegmentationResult
 from .template import _template
+
+
+@functools.lru_cache(maxsize=8)
+def _line(elements_bytes: bytes) -> _Line:
+    """The linear array's axis from its element centres (n, 3) mm as bytes (cached: a run segments every
+    acquisition with the same probe). Read-only by convention."""
+    return _Line(np.frombuffer(elements_bytes, dtype=float).reshape(-1, 3))
+
+
+@functools.lru_cache(maxsize=1)
+def _default_config() -> SegmentationConfig:
+    """The default settings (built once: validating a pydantic model costs more than segmenting's glue).
+    Read-only by convention."""
+    return SegmentationConfig()
 
 
 def _get(cd, key):
     if isinstance(cd, Mapping):
         return cd.get(key)
     return getattr(cd, key, None)
+
+
+def _native(a: np.ndarray) -> np.ndarray:
+    """Channel data the compiled kernels can read: native byte order, float16 widened to float32."""
+    if a.dtype == np.float16:
+        return a.astype(np.float32)
+    return a if a.dtype.isnative else a.astype(a.dtype.newbyteorder("="))
 
 
 def _validate(cd, source: str = "channel data") -> None:
@@ -45,9 +68,9 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
     Linear array: lateral_mm and range_mm. Bi-plane (rf2 present and both arrays see the source): the 3-D
     position (lateral, axial, elevation). ok False (positions NaN) where no arrival is found. InputError for bad
     input."""
-    cfg = config or SegmentationConfig()
+    cfg = config or _default_config()
     _validate(channel_data)
-    rf = np.asarray(_get(channel_data, "rf"))
+    rf = _native(np.asarray(_get(channel_data, "rf")))
     A = rf.shape[0]
     fs = float(np.asarray(_get(channel_data, "fs")))
     t0 = np.broadcast_to(np.asarray(_get(channel_data, "t0"), float), (A,)).astype(float)
@@ -56,16 +79,16 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
     pulse = _get(channel_data, "pulse")
     tmpl = _template(None if pulse is None else np.asarray(pulse, float).tobytes(), None if f0 is None else float(f0),
                      fs, cfg.fractional_bandwidth)
-    line = _Line(np.asarray(_get(channel_data, "elements_mm"), float))
+    line = _line(np.ascontiguousarray(_get(channel_data, "elements_mm"), dtype=float).tobytes())
     half = float(np.max(np.abs(line.a)))
     rf2 = _get(channel_data, "rf2") if cfg.biplane else None
     el2 = None if rf2 is None else np.asarray(_get(channel_data, "elements2_mm"), float)
-    rf2 = None if rf2 is None else np.asarray(rf2)
+    rf2 = None if rf2 is None else _native(np.asarray(rf2))
 
-    def processors(c_cfg):
+    def processors(c_cfg, linear_only=False):
         lin = _Channels(line.n, tmpl, fs, rf.shape[2], c, c_cfg, np.hypot(cfg.max_range_mm, 2 * half),
                         c_cfg.coarse_elements)
-        if rf2 is None:
+        if rf2 is None or linear_only:
             return lin, None
         far = float(np.max(np.linalg.norm(el2 - line.centre, axis=1)))
         return lin, _Channels(el2.shape[0], tmpl, fs, rf2.shape[2], c, c_cfg, cfg.max_range_mm + far + half,
@@ -76,15 +99,16 @@ def segment(channel_data, config: SegmentationConfig | None = None) -> Segmentat
     # aperture at short range or a weak signal can leave too few detections in the subset)
     full_cfg = cfg.model_copy(update={"coarse_elements": line.n})
     retry = cfg.retry_all_elements and lin.coarse_idx.size < line.n
-    lin_f = processors(full_cfg)[0] if retry else None
-    rng = np.random.default_rng(cfg.seed)
+    lin_f = processors(full_cfg, True)[0] if retry else None
     parts = []
     for i0 in range(0, A, cfg.chunk):
         sl = slice(i0, min(A, i0 + cfg.chunk))  # a view, not a copy
-        parts.append(_segment_chunk(lin, line, rf[sl], t0[sl], rng, cfg, cvx, None if rf2 is None else rf2[sl], el2,
+        parts.append(_segment_chunk(lin, line, rf[sl], t0[sl], cfg, cvx, None if rf2 is None else rf2[sl], el2,
                                     lin_f, full_cfg))
-    r = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    return _assemble(line, r)
+    r = parts[0] if len(parts) == 1 else {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    res = _assemble(line, r)
+    pulse_check.apply(res, rf, t0, fs, c, tmpl, pulse is not None, f0, cfg)  # sets PULSE_MISMATCH (pulse_check.py)
+    return res
 
 
 def _assemble(line: _Line, r: dict) -> SegmentationResult:
@@ -133,4 +157,6 @@ def _assemble(line: _Line, r: dict) -> SegmentationResult:
         lateral_mm=mask(lateral), axial_mm=mask(axial), elevation_mm=mask(elev), range_mm=mask(rng_),
         amplitude=r["amplitude"], snr_db=r["snr_db"], ok=ok.copy(), is3d=is3d,
         sd_lateral_mm=mask(sd_lat), sd_axial_mm=mask(sd_ax), sd_elevation_mm=mask(sd_el), sd_range_mm=mask(sd_rng),
-        n_elements=np.where(ok, n_el, 0), linear=linear, convex=convex)
+        n_elements=np.where(ok, n_el, 0), linear=linear, convex=convex, quality=r["quality"],
+        competing_lateral_mm=line.centre[0] + r["competing"][:, 0] * ux,
+        competing_range_mm=np.sqrt(np.maximum(r["competing"][:, 1], 0.0)))

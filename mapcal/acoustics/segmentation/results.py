@@ -9,11 +9,13 @@ import io
 
 import numpy as np
 
+from mapcal.acoustics import arrivals
 from mapcal.config import SegmentationConfig, load_config
 
 
 CSV_COLUMNS = ("acq", "lateral_mm", "axial_mm", "elevation_mm", "range_mm", "amplitude", "snr_db", "ok")
-EXTRA_COLUMNS = ("sd_lateral_mm", "sd_axial_mm", "sd_elevation_mm", "sd_range_mm", "n_elements", "snr2_db")
+EXTRA_COLUMNS = ("sd_lateral_mm", "sd_axial_mm", "sd_elevation_mm", "sd_range_mm", "n_elements", "snr2_db",
+                 "quality", "competing_lateral_mm", "competing_range_mm")
 
 
 @dataclass
@@ -59,6 +61,10 @@ class SegmentationResult:
     n_elements: np.ndarray
     linear: ArrayArrivals
     convex: ArrayArrivals | None = None
+    quality: np.ndarray | None = None  # (n_acq,) int flags, mapcal.acoustics.arrivals (COMPETING, CLIPPED, ...)
+    competing_lateral_mm: np.ndarray | None = None  # the other arrival that fits a point source (coarse), or NaN
+    competing_range_mm: np.ndarray | None = None
+    pulse_check: object | None = None  # pulse_check.PulseCheck: does the configured pulse match the data?
 
     @property
     def n_acq(self) -> int:
@@ -90,5 +96,6 @@ def result_to_csv(result: SegmentationResult) -> str:
                     _fmt(result.range_mm[i]), _fmt(result.amplitude[i], 3), _fmt(result.snr_db[i], 2), int(ok),
                     _fmt(result.sd_lateral_mm[i], 5), _fmt(result.sd_axial_mm[i], 5),
                     _fmt(result.sd_elevation_mm[i], 5), _fmt(result.sd_range_mm[i], 5),
-                    int(result.n_elements[i]), _fmt(snr2[i], 2)])
+                    int(result.n_elements[i]), _fmt(snr2[i], 2), arrivals.flag_text(result.quality[i]),
+                    _fmt(result.competing_lateral_mm[i]), _fmt(result.competing_range_mm[i])])
     return buf.getvalue()
