@@ -947,6 +947,18 @@ def phase_picks(z, s0, t0, d_pred, inside, ok, flip, geom, tab_phase, tab_delta,
 
 
 @_kernel()
+def kept(w, keep):
+    """A copy of the weights w (A, n) with 0 where ``keep`` (A, n) is False."""
+    A, n = w.shape
+    out = np.zeros((A, n))
+    for a in range(A):
+        for i in range(n):
+            if keep[a, i]:
+                out[a, i] = w[a, i]
+    return out
+
+
+@_kernel()
 def envelope_pass(z, s0, t0, theta, E, inside, ok, gate, geom, noise, e2, d2, min_snr, w_prev, grow, gap, masked):
     """``envelope_picks`` at the paths of θ (A, p) to the elements E (``predict_paths``); with ``masked`` the
     weights are kept only on the main cluster (``main_cluster``, bridging ``gap``) of the elements inside the
@@ -954,17 +966,7 @@ def envelope_pass(z, s0, t0, theta, E, inside, ok, gate, geom, noise, e2, d2, mi
     d_pred = predict_paths(theta, E)
     dist, amp, usable, w = envelope_picks(z, s0, t0, d_pred, inside, ok, gate, geom, noise, e2, d2, min_snr)
     if masked:
-        sp = span(w_prev, grow)
-        A, n = w.shape
-        wm = np.empty((A, n))
-        for a in range(A):
-            for i in range(n):
-                wm[a, i] = w[a, i] if sp[a, i] else 0.0
-        mc = main_cluster(wm, gap)
-        for a in range(A):
-            for i in range(n):
-                if not mc[a, i]:
-                    w[a, i] = 0.0
+        w = kept(w, main_cluster(kept(w, span(w_prev, grow)), gap))
     return dist, amp, usable, w
 
 
@@ -977,17 +979,8 @@ def phase_pass(z, s0, t0, theta, E, inside, ok, flip, geom, tab_phase, tab_delta
     d_pred = predict_paths(theta, E)
     dist, amp, usable, w = phase_picks(z, s0, t0, d_pred, inside, ok, flip, geom, tab_phase, tab_delta, tab_mag,
                                        noise, e2, d2, min_snr)
-    A, n = w.shape
-    for a in range(A):
-        for i in range(n):
-            if not keep[a, i]:
-                w[a, i] = 0.0
-    mc = main_cluster(w, gap)
-    for a in range(A):
-        for i in range(n):
-            if not mc[a, i]:
-                w[a, i] = 0.0
-    return dist, amp, usable, w
+    w = kept(w, keep)
+    return dist, amp, usable, kept(w, main_cluster(w, gap))
 
 
 @_kernel()
