@@ -649,6 +649,13 @@ def coarse_detect(pw, t0, geom, gate, scale, int_data, detect_ratio, k_wrap, wid
 
 
 @_kernel()
+def _dot3(x, y, z, M, i):
+    """x·M[i, 0] + y·M[i, 1] + z·M[i, 2] for M (k, 3), summed in that order as np.sum sums a 3-vector (no
+    temporary array)."""
+    return x * M[i, 0] + y * M[i, 1] + z * M[i, 2]
+
+
+@_kernel()
 def _circle_point(frame, l, r, psi, out):
     """out (3,) = c + l·u + r·(cos ψ·n1 + sin ψ·n2), frame (4, 3) = (c, u, n1, n2) of the linear array's axis."""
     cs, sn = np.cos(psi), np.sin(psi)
@@ -672,13 +679,13 @@ def ransac_circle(frame, l, r, elements, d_c, pool, top, tol_mm):
     rho = np.empty(n)
     alpha = np.empty(n)
     e2n = np.empty(n)
-    for i in range(n):
-        rel = elements[i] - frame[0]
-        el[i] = np.sum(rel * frame[1])
-        a1, a2 = np.sum(rel * frame[2]), np.sum(rel * frame[3])
+    for i in range(n):  # scalar arithmetic throughout: a 3-vector temporary in these loops is an allocation
+        r0, r1, r2 = elements[i, 0] - frame[0, 0], elements[i, 1] - frame[0, 1], elements[i, 2] - frame[0, 2]
+        el[i] = _dot3(r0, r1, r2, frame, 1)
+        a1, a2 = _dot3(r0, r1, r2, frame, 2), _dot3(r0, r1, r2, frame, 3)
         rho[i] = np.hypot(a1, a2)
         alpha[i] = np.arctan2(a2, a1)
-        e2n[i] = np.sum(elements[i] ** 2)
+        e2n[i] = _dot3(elements[i, 0], elements[i, 1], elements[i, 2], elements, i)
     psi = np.empty(2 * kc)
     cand = np.empty(2 * kc, np.bool_)
     p = np.empty(3)
@@ -695,21 +702,21 @@ def ransac_circle(frame, l, r, elements, d_c, pool, top, tol_mm):
         best, best_score = 0, -1
         for j in range(2 * kc):
             _circle_point(frame, la, ra, psi[j], p)
-            p2 = np.sum(p * p)
+            p2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2]
             cnt = 0
             for i in range(n):
                 if pool[a, i]:
-                    d2 = p2 + e2n[i] - 2 * np.sum(p * elements[i])
+                    d2 = p2 + e2n[i] - 2 * _dot3(p[0], p[1], p[2], elements, i)
                     if abs(np.sqrt(max(d2, 0.0)) - d_c[a, i]) < tol_mm:
                         cnt += 1
             sc = cnt if cand[j] else -1
             if sc > best_score:
                 best, best_score = j, sc
         _circle_point(frame, la, ra, psi[best], p)
-        p2 = np.sum(p * p)
+        p2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2]
         for i in range(n):
             if pool[a, i]:
-                d2 = p2 + e2n[i] - 2 * np.sum(p * elements[i])
+                d2 = p2 + e2n[i] - 2 * _dot3(p[0], p[1], p[2], elements, i)
                 inl_out[a, i] = abs(np.sqrt(max(d2, 0.0)) - d_c[a, i]) < tol_mm
         ps = psi[best]
         for _ in range(4):  # Gauss-Newton in ψ on the consensus set
@@ -719,9 +726,9 @@ def ransac_circle(frame, l, r, elements, d_c, pool, top, tol_mm):
             num, den = 0.0, 0.0
             for i in range(n):
                 if inl_out[a, i]:
-                    diff = p - elements[i]
-                    d = np.sqrt(np.sum(diff * diff))
-                    jac = np.sum(diff * ds) / max(d, 1e-9)
+                    x, y, z = p[0] - elements[i, 0], p[1] - elements[i, 1], p[2] - elements[i, 2]
+                    d = np.sqrt(x * x + y * y + z * z)
+                    jac = (x * ds[0] + y * ds[1] + z * ds[2]) / max(d, 1e-9)
                     num += jac * (d_c[a, i] - d)
                     den += jac * jac
             if den > 0:
