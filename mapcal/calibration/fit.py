@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from mapcal.config import CalibrationConfig, NoiseModel
 from mapcal.errors import InputError
 
-from .geometry import apply
+from .geometry import apply, covariance_to_flange, image_to_flange_mm
 from .invariants import recover_rolls
 from .model import NUISANCES, MeasurementSet, nuisance_jacobian, predict, residuals, update
 from .observability import fisher_covariance, inverse_information, require_observable
@@ -45,7 +45,9 @@ class CalibrationResult:
         res = self.residuals_mm if self.inlier is None else self.residuals_mm[self.inlier]
         return float(np.sqrt(np.nanmean(res**2)))
 
-    def to_json(self) -> dict:
+    def to_json(self, tcp_offset=None) -> dict:
+        """The calibration file (docs/formats.md "Calibration file"); ``tcp_offset`` (6,) m + rotvec, the setTcp
+        pose of the TCP whose poses the rows hold, adds the ``tcp`` record (:func:`tcp_record`); None: unknown."""
         out = {
             "format": "mapcal.calibration/1",
             "image_to_tcp": self.image_to_tcp.tolist(),
@@ -67,7 +69,21 @@ class CalibrationResult:
             out["nuisance"] = self.nuisance
         if self.notes:
             out["notes"] = self.notes
+        if tcp_offset is not None:
+            out["tcp"] = tcp_record(self.image_to_tcp, self.covariance, tcp_offset)
         return out
+
+
+def tcp_record(image_to_tcp: np.ndarray, covariance: np.ndarray | None, tcp_offset) -> dict:
+    """The TCP X is stated relative to: ``frame`` "flange" (a zero TCP offset) or "tcp", the ``tcp_offset`` (m,
+    rotvec, flange frame, ur_rtde setTcp), and X in the flange frame (``image_to_flange``, 4x4 mm, and its
+    ``covariance_flange`` when X has a covariance)."""
+    offset = [float(v) for v in tcp_offset]
+    out = {"frame": "tcp" if any(offset) else "flange", "tcp_offset": offset,
+           "image_to_flange": image_to_flange_mm(image_to_tcp, offset).tolist()}
+    if covariance is not None:
+        out["covariance_flange"] = covariance_to_flange(covariance, offset).tolist()
+    return out
 
 
 # ------------------------------------------------------------------------------------------------ checks

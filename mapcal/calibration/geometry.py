@@ -80,6 +80,28 @@ def rotvec_to_transform(rotvec: np.ndarray, translation: np.ndarray) -> np.ndarr
     return make_transform(Rotation.from_rotvec(np.asarray(rotvec, dtype=float)).as_matrix(), translation)
 
 
+def image_to_flange_mm(image_to_tcp_mm: np.ndarray, tcp_offset) -> np.ndarray:
+    """X re-expressed in the tool-flange frame: ``tcp_in_flange · image_to_tcp`` (..., 4, 4) mm, where ``tcp_offset``
+    is the ur_rtde setTcp pose of the TCP the image_to_tcp refers to, in the flange frame (6,) m + rotvec."""
+    return pose_to_transform_mm(np.asarray(tcp_offset, dtype=float)) @ np.asarray(image_to_tcp_mm, dtype=float)
+
+
+def retarget_image_to_tcp(image_to_tcp_mm: np.ndarray, from_offset, to_offset) -> np.ndarray:
+    """X relative to the TCP ``from_offset`` -> relative to the TCP ``to_offset`` (both setTcp poses in the flange
+    frame, m + rotvec): ``inv(tcp_to) · tcp_from · X`` (..., 4, 4) mm."""
+    return invert(pose_to_transform_mm(np.asarray(to_offset, dtype=float))) @ image_to_flange_mm(image_to_tcp_mm, from_offset)
+
+
+def covariance_to_flange(covariance: np.ndarray, tcp_offset) -> np.ndarray:
+    """X's (6, 6) covariance of [rotation vector (rad, left perturbation), translation (mm)] in the TCP frame, as
+    the covariance of ``image_to_flange_mm(X, tcp_offset)`` in the flange frame: ``B C Bᵀ``, B = diag(R, R), R the
+    TCP's rotation in the flange frame (a left perturbation and a translation step both turn with it)."""
+    rot = Rotation.from_rotvec(np.asarray(tcp_offset, dtype=float)[3:]).as_matrix()
+    b = np.zeros((6, 6))
+    b[:3, :3] = b[3:, 3:] = rot
+    return b @ np.asarray(covariance, dtype=float) @ b.T
+
+
 def quat_wxyz(rotation: np.ndarray) -> np.ndarray:
     """Rotation matrices ``(..., 3, 3)`` -> unit quaternions ``(..., 4)`` scalar first (MuJoCo's order)."""
     rotation = np.asarray(rotation, dtype=float)

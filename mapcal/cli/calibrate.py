@@ -24,6 +24,21 @@ def _observations_path(args) -> Path:
     raise InputError("nothing to calibrate: give a run directory or --observations F.csv")
 
 
+def _tcp_offset(args):
+    """The TCP whose poses the rows hold (setTcp pose in the flange frame, m + rotvec): a run directory's
+    ``[rig] tcp_offset`` (its config.json), else --config's, else None (unknown: the file then has no ``tcp``)."""
+    stored = Path(args.run_dir) / "config.json" if args.run_dir else None
+    if stored is not None and stored.is_file():
+        from mapcal.config import config_from_dict
+        from mapcal.protocol.dataset import _read_json_file
+
+        doc = _read_json_file(stored, "restore it from a backup of the run")
+        if not isinstance(doc, dict):
+            raise InputError(f"{str(stored)!r} is not a config (a JSON object); restore it from a backup of the run")
+        return config_from_dict(doc, str(stored)).rig.tcp_offset
+    return load_config(args.config).rig.tcp_offset if args.config else None
+
+
 def calibrate_command(args) -> int:
     from mapcal.calibration.estimators import METHODS, calibrate
     from mapcal.calibration.observations import read_observations_csv
@@ -38,7 +53,7 @@ def calibrate_command(args) -> int:
     cfg = load_config(args.config).calibration
     obs = read_observations_csv(_observations_path(args))
     result = calibrate(obs, cfg, args.method)
-    doc = result.to_json()
+    doc = result.to_json(tcp_offset=_tcp_offset(args))
     if args.out:
         atomic_write_json(args.out, doc)
         print(f"wrote {args.out}: method {result.method}, {result.n_poses} poses, {result.n_acquisitions} "

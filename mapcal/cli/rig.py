@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mapcal.calibration.geometry import retarget_image_to_tcp
 from mapcal.config import Config
 from mapcal.errors import InputError
 from mapcal.medium import speed_of_sound
@@ -50,6 +51,7 @@ def make_rig(config: Config, seed: int) -> Rig:
             "image_to_tcp": arm.true_image_to_tcp_mm().tolist(),
             "element_in_base_mm": arm.true_element_in_base_mm().tolist(),
             "cad_image_to_tcp": cad_image_to_tcp_mm(config).tolist(),
+            "tcp_offset": list(config.rig.tcp_offset),  # the TCP both X's are relative to (m, rotvec, flange frame)
             "mount_error": scene.mount_error_mm.tolist(),
             "dh_delta": arm.true_dh_delta.tolist(),
             "water_temperature_c": water_c,
@@ -70,8 +72,20 @@ def make_rig(config: Config, seed: int) -> Rig:
     receiver = NpzDirectoryReceiver(_npz_dir(config), b.receiver_timeout_s, latest=b.npz_latest)
     arm = RtdeArm(b, config.rig, settle_s=config.protocol.settle_time_s)
     truth_file = Path(_npz_dir(config)) / "truth.json"  # published by `mapcal ursim --daq-dir` (simulation only)
-    truth = json.loads(truth_file.read_text()) if truth_file.is_file() else None
+    truth = truth_in_tcp(json.loads(truth_file.read_text()), arm.tcp_offset) if truth_file.is_file() else None
     return Rig(arm, receiver, "ur_rtde", truth=truth)
+
+
+def truth_in_tcp(truth: dict, tcp_offset) -> dict:
+    """The simulation's truth record with its X's (``image_to_tcp``, ``cad_image_to_tcp``, 4x4 mm) relative to the
+    TCP ``tcp_offset`` (m, rotvec, flange frame) the run drives: ``mapcal ursim --daq-dir`` states them for the
+    TCP the controller started with (``truth["tcp_offset"]``; zero when absent)."""
+    start = truth.get("tcp_offset", [0.0] * 6)
+    out = {**truth, "tcp_offset": [float(v) for v in tcp_offset]}
+    for key in ("image_to_tcp", "cad_image_to_tcp"):
+        if key in truth:
+            out[key] = retarget_image_to_tcp(np.asarray(truth[key], float), start, tcp_offset).tolist()
+    return out
 
 
 def _npz_dir(config: Config) -> str:

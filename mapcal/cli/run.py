@@ -296,7 +296,7 @@ def geometric_rehearsal(args) -> int:
     atomic_write_json(out / "truth.json", {"image_to_tcp": record.image_to_tcp.tolist(),
                                            "element_in_base_mm": record.element_in_base_mm.tolist(),
                                            "cad_image_to_tcp": cad.tolist()})
-    atomic_write_json(out / "calibration.json", result.to_json())
+    atomic_write_json(out / "calibration.json", result.to_json(tcp_offset=config.rig.tcp_offset))
     rot_err, t_err = transform_error(result.image_to_tcp, truth)
     cad_rot, cad_t = transform_error(cad, truth)
     print(f"geometric rehearsal: {obs.group_ids().size} poses x {proto.n_points} points, {sim.array} array, "

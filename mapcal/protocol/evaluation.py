@@ -140,7 +140,7 @@ def report_run(run: RunDirectory, config: Config, recorder=None, *, rig_frames=N
     for entry in default.excluded:  # name the excluded rows by acquisition file (a midplane row by its search)
         key = "midplane_search" if entry["midplane"] else "acquisition"
         entry[key] = entry["point"] if entry["midplane"] else index.get((entry["pose"], entry["point"]))
-    run.write_json("calibration.json", default.to_json())
+    run.write_json("calibration.json", default.to_json(tcp_offset=config.rig.tcp_offset))  # the TCP the run drove
     run.write_json("evaluation.json", {k: v for k, v in summary.items() if k != "results"})
     residual_figure(run.path / "residuals.png", obs, default, f"{run.path.name}: {default.method} residuals")
     if recorder is not None:

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from mapcal.acoustics.channel_data import ChannelData
 from mapcal.config import BackendConfig, RigConfig
@@ -30,6 +31,7 @@ LOST_S = 2.0  # s without a new RTDE state package (or an answer) before the con
 CONNECT_TIMEOUT_S = 30.0  # ur_rtde's handshake, script upload and start (it waits up to 5 s for each step)
 REQUEST_TIMEOUT_S = 3.0  # a state read or a stop command
 CLOSE_S = 3.0
+TCP_TOL_M, TCP_TOL_RAD = 1e-6, 1e-6  # the TCP read back (getTCPOffset) must be the one set, to these
 PROBE_S = 0.5  # s between the watchdog's looks at the RTDE port while ur_rtde connects
 RTDE_PORT = 30004
 
@@ -37,6 +39,21 @@ RTDE_PORT = 30004
 def _timeout_s(distance: float, speed: float, acceleration: float) -> float:
     """A generous bound on a trapezoidal move's duration (distance in m or rad): 3x the profile, plus 10 s."""
     return 10.0 + 3.0 * (distance / max(speed, 1e-6) + speed / max(acceleration, 1e-6))
+
+
+def check_tcp_offset(active, configured, host: str) -> None:
+    """InputError (one line) when the controller's TCP ``active`` (getTCPOffset after setTcp, m + rotvec, flange
+    frame) is not ``configured`` (``[rig] tcp_offset``): the run would record poses of another TCP than the one
+    X is stated relative to."""
+    a, c = np.asarray(active, dtype=float).ravel(), np.asarray(configured, dtype=float)
+    ok = a.shape == (6,) and bool(np.isfinite(a).all())
+    if ok:
+        angle = (Rotation.from_rotvec(a[3:]).inv() * Rotation.from_rotvec(c[3:])).magnitude()
+        ok = np.linalg.norm(a[:3] - c[:3]) <= TCP_TOL_M and angle <= TCP_TOL_RAD
+    if not ok:
+        raise InputError(f"the UR controller at {host} reports TCP offset {np.round(a, 6).tolist()} (getTCPOffset) "
+                         f"after setTcp({np.round(c, 6).tolist()}) (rig.tcp_offset): another TCP is active (an "
+                         "installation or another client overriding it?); nothing moved")
 
 
 def check_workspace(tcp_poses: np.ndarray, backend: BackendConfig) -> None:
@@ -201,7 +218,9 @@ class RtdeArm:
         self._settled = None  # the state the last move ended in (its reply), until the next command
         atexit.register(self.close)  # also when the run ends before the protocol closes the arm
         try:
-            self._worker.request("connect", CONNECT_TIMEOUT_S, tcp_offset=[float(v) for v in rig.tcp_offset])
+            active = self._worker.request("connect", CONNECT_TIMEOUT_S, tcp_offset=[float(v) for v in rig.tcp_offset])
+            check_tcp_offset(active["tcp_offset"], rig.tcp_offset, backend.host)
+            self.tcp_offset = np.asarray(active["tcp_offset"], dtype=float)  # the TCP the poses are of
         except BaseException:
             self.close()
             raise

@@ -11,7 +11,8 @@ request ``{"id": N, "op": OP, ...}``, reply ``{"id": N, "ok": VALUE}`` or ``{"id
 TEXT}`` with KIND ``connect`` (could not connect), ``stopped`` (protective/emergency stop, program ended,
 refused or overlong move), ``lost`` (the connection to the controller is gone). Ops:
 
-- ``connect {tcp_offset}``: receive and control interfaces, ``setTcp``;
+- ``connect {tcp_offset}``: receive and control interfaces, ``setTcp``; ``ok`` is ``{"tcp_offset": [6]}``, the
+  controller's TCP read back with ``getTCPOffset`` (the parent checks it is the one set);
 - ``move {kind: "moveL"|"moveJ", target, speed, acceleration, limit_s, settle_s}``: an asynchronous ur_rtde
   move polled every ``POLL_S`` until it ends, checking the robot's state; ``ok`` is the settled state (as ``state``
   gives it, read after the settle wait and a fresh package);
@@ -112,7 +113,7 @@ class Worker:
     def lost(self) -> str:
         return f"lost the connection to the UR controller at {self.host}"
 
-    def connect(self, tcp_offset) -> None:
+    def connect(self, tcp_offset) -> dict:
         import rtde_control
         import rtde_receive
 
@@ -125,8 +126,13 @@ class Worker:
             self.control = rtde_control.RTDEControlInterface(self.host)
         except RuntimeError as exc:
             raise Stopped("connect", f"cannot connect to the UR controller at {self.host}: {exc}") from None
-        self.control.setTcp([float(v) for v in tcp_offset])
+        try:
+            self.control.setTcp([float(v) for v in tcp_offset])
+            active = [float(v) for v in self.control.getTCPOffset()]
+        except RuntimeError as exc:
+            raise Stopped("connect", f"cannot set the TCP on the UR controller at {self.host}: {exc}") from None
         threading.Thread(target=self.heartbeat, name="rtde-heartbeat", daemon=True).start()
+        return {"tcp_offset": active}
 
     def heartbeat(self) -> None:
         r, c, last = self.receive, self.control, None
