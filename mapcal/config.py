@@ -342,7 +342,8 @@ class ProtocolConfig(Section):
         "every orientation, as in the paper")
     rotation_frame: Literal["image", "tcp", "base"] = Field(
         "image", description="frame whose x, y, z axes the grid rotations turn about, at the reference pose: the "
-        "CAD image frame, the TCP frame or the Base frame; the pivot is the element's estimated position")
+        "CAD image frame, the TCP frame (rig.tcp_offset's: the one choice whose image motion depends on the TCP "
+        "driven) or the Base frame; the pivot is the element's estimated position")
     capture_lateral_mm: float = Field(15.0, gt=0, le=100, description="capture range: largest |lateral| (image x) "
                                       "of the CAD-predicted element position, mm")
     capture_depth_min_mm: float = Field(10.0, ge=0, le=500, description="capture range: smallest depth (image y), mm")
@@ -394,7 +395,10 @@ class RigConfig(Section):
         "auto", description="the arm: ur5 (CB3) or ur5e; auto = the UR5, or under `mapcal ursim` the model its "
         "controller version drives (3.x: ur5, 5.x: ur5e); set ur5 or ur5e to insist on one (the default home_q "
         "follows it)")
-    tcp_offset: Vec6 = Field((0.0,) * 6, description="ur_rtde setTcp pose of the TCP in the flange frame (m, rotvec)")
+    tcp_offset: Vec6 = Field((0.0,) * 6, description="ur_rtde setTcp pose of the TCP in the flange frame (m, rotvec): "
+                             "the run sets it, checks it with getTCPOffset, records that TCP's poses and states X "
+                             "relative to it (calibration.json \"tcp\" also gives X in the flange frame); zero: the "
+                             "flange. The CAD X below is relative to this TCP")
     cad_image_to_tcp_mm: Vec3 = Field((10.0, 0.0, 220.0), description="nominal (CAD) image origin in the TCP frame, mm")
     cad_image_to_tcp_rotvec: Vec3 = Field(
         (-1.2091995761561452,) * 3, description="nominal (CAD) image orientation in the TCP frame, rotation vector (rad)"

@@ -49,6 +49,32 @@ def test_calibrate_writes_the_interface_json(tmp_path, dataset):
     assert np.linalg.norm(np.array(doc["element_in_base_mm"]) - truth.element_in_base_mm) < 1.0
 
 
+def test_calibrate_states_the_tcp_its_rows_are_of(tmp_path, dataset):
+    """A run directory's calibration names the TCP of its config.json (X also in the flange frame), --config's
+    likewise; a bare table without --config has no ``tcp`` (the frame is unknown)."""
+    from mapcal.calibration.geometry import image_to_flange_mm
+    from mapcal.config import Config, RigConfig
+
+    obs, _ = dataset
+    tcp = [0.0, 0.0, 0.05, 0.1, -0.2, 0.3]
+    run = tmp_path / "run"
+    run.mkdir()
+    write_observations_csv(run / "observations.csv", obs)
+    (run / "config.json").write_text(json.dumps(Config(rig=RigConfig(tcp_offset=tcp)).model_dump(mode="json")))
+    (tmp_path / "flange.toml").write_text("[rig]\ntcp_offset = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]\n")
+    docs = {}
+    for name, args in (("run", [run]), ("config", ["--observations", run / "observations.csv", "--config",
+                                                     tmp_path / "flange.toml"]),
+                       ("bare", ["--observations", run / "observations.csv"])):
+        code, out, err = run_cli("calibrate", *args)
+        assert code == 0, err
+        docs[name] = json.loads(out)
+    rec = docs["run"]["tcp"]
+    assert rec["frame"] == "tcp" and rec["tcp_offset"] == tcp
+    np.testing.assert_allclose(rec["image_to_flange"], image_to_flange_mm(np.array(docs["run"]["image_to_tcp"]), tcp))
+    assert docs["config"]["tcp"]["frame"] == "flange" and "tcp" not in docs["bare"]
+
+
 def test_calibrate_columns_in_any_order_and_extra_columns(tmp_path, dataset):
     obs, truth = dataset
     lines = observations_to_csv_text(obs).splitlines()

@@ -279,3 +279,23 @@ def test_protocol_config_fields():
     with pytest.raises(InputError, match="joint_speed"):
         config_from_dict({"protocol": {"joint_speed": 4.0}})  # above 180°/s
     assert Config().protocol.layout == "slab"
+
+
+@pytest.mark.parametrize("frame", ["image", "base"])
+def test_the_planned_image_poses_do_not_depend_on_the_tcp_driven(frame):
+    """The same probe driven by the flange or by a TCP 50 mm down its shaft and turned (its CAD X and reference pose
+    re-expressed for that TCP): every acquisition's image pose (target · CAD X) is the same to 1e-9 mm / deg."""
+    from mapcal.calibration.geometry import pose_to_transform_mm, retarget_image_to_tcp, transform_error, transform_mm_to_pose
+
+    tcp = [0.0, 0.0, 0.05, 0.1, -0.2, 0.3]
+    proto = PROTO.model_copy(update={"rotation_frame": frame})
+    x_tcp = retarget_image_to_tcp(X_CAD, [0.0] * 6, tcp)
+    home_tcp = transform_mm_to_pose(pose_to_transform_mm(HOME) @ pose_to_transform_mm(tcp))
+    image = {}
+    for name, x, home in (("flange", X_CAD, HOME), ("tcp", x_tcp, home_tcp)):
+        pivot = apply(x, np.array([0.0, 30.0, 0.0]))
+        plan = build_plan(proto, home, pivot, x)
+        image[name] = plan_grid(plan, pose_to_transform_mm(plan.tcp_pose) @ x)
+    a, b = image["flange"].reshape(-1, 4, 4), image["tcp"].reshape(-1, 4, 4)
+    worst = np.max([transform_error(p, q) for p, q in zip(a, b)], axis=0)
+    assert worst[0] < 1e-9 and worst[1] < 1e-9, worst
