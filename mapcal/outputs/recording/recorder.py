@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mapcal.calibration.geometry import pose_to_transform_m
+from mapcal.calibration.geometry import invert, pose_to_transform_m
 from mapcal.config import grpc_url
 
 from .images import _image_transform, _rgba, arrival_samples, envelope_image, image_overlays
@@ -237,9 +237,10 @@ class Recorder:
             rec.log(f"world/rig/{name}", rr.Transform3D(translation=p, quaternion=q), static=True)
         rec.log("world/tcp", rr.TransformAxes3D(0.03), static=True)
         if not self.links.from_state:  # no probe model on the real arm: its shaft, flange to the image
-            tip = self.cad[:3, 3] * 1e-3
+            flange = invert(pose_to_transform_m(self.config.rig.tcp_offset))[:3, 3]  # in the TCP frame, m
+            tip = self.cad[:3, 3] * 1e-3 - flange
             quat = Rotation.align_vectors([tip / np.linalg.norm(tip)], [[0.0, 0.0, 1.0]])[0].as_quat()
-            rec.log("world/tcp/probe", rr.Capsules3D(translations=[[0, 0, 0]], lengths=[np.linalg.norm(tip)],
+            rec.log("world/tcp/probe", rr.Capsules3D(translations=[flange], lengths=[np.linalg.norm(tip)],
                                                      radii=[0.011], quaternions=[quat], colors=[[60, 60, 70]]), static=True)
         rec.log("world/tcp/cad_image", _image_transform(rr, self.cad), static=True)
         rec.log("world/tcp/image", _image_transform(rr, self.cad), static=True)
