@@ -20,6 +20,7 @@ controller's totals, printed when `mapcal ursim` stops).
 
     python scripts/bench_ursim.py                    # tables + bench-out/ursim.json (about 15 min)
     python scripts/bench_ursim.py --mode grid --steps 3    # a shorter grid (27 orientations x 5 points)
+    python scripts/bench_ursim.py --mode both        # the grid and the adaptive protocol side by side
     python scripts/bench_ursim.py --skip-protocol    # streaming and moveL only (about 30 s)
 """
 
@@ -174,6 +175,28 @@ def bench_protocol(seed: int, host: str, protocol: str = "") -> dict:
             "wall_over_planned_motion": piped["wall_s"] / piped["planned_motion_s"]}
 
 
+def print_protocol(protocol: dict, keys: str, seed: int) -> None:
+    """The tables of one :func:`bench_protocol` result (``keys``: its [protocol] lines)."""
+    print(f"\nprotocol of configs/ur5.toml ({' '.join(keys.split())}), seed {seed} | acquisitions | wall s | planned motion s | "
+          "X error deg (its SD) | X error mm (its SD) |")
+    print("|---|---|---|---|---|---|")
+    for name in ("serial", "ur_rtde", "direct"):
+        r = protocol[name]
+        print(f"| {name} | {r['n_acquisitions']} | {r['wall_s']:.1f} | {r['planned_motion_s']:.1f} | "
+              f"{r['rotation_error_deg']:.3f} ({r['sd_rotation_deg']:.3f}) | "
+              f"{r['translation_error_mm']:.3f} ({r['sd_translation_mm']:.3f}) |")
+    print("\nthrough ur_rtde | motions | profiles s | arm settling s | settle waits s | capture s | needed s "
+          "| protocol wall s | wall / needed |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name in ("serial", "ur_rtde"):
+        r = protocol[name]
+        print(f"| {'pipeline' if r['pipeline'] else 'serial'} | {r['motions']} | {r['profile_s']:.1f} | "
+              f"{r['arm_settle_s']:.1f} | {r['settle_wait_s']:.1f} | {r['capture_s']:.1f} | {r['needed_s']:.1f} | "
+              f"{r['protocol_wall_s']:.1f} | {r['ratio']:.3f} |")
+    print(f"wall time through ur_rtde (pipeline) / direct: {protocol['wall_ratio']:.1f}; "
+          f"/ planned robot motion time: {protocol['wall_over_planned_motion']:.2f}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--stream-s", type=float, default=3.0)
@@ -183,8 +206,9 @@ def main(argv=None) -> int:
                     "so that the benchmark does not meet a test suite or a `mapcal ursim` on 127.0.0.1)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the simulated rig for the protocol comparison")
     ap.add_argument("--skip-protocol", action="store_true", help="skip the full protocol runs (about 15 min)")
-    ap.add_argument("--mode", choices=("adaptive", "grid"), default="adaptive", help="protocol.mode (default: "
-                    "adaptive, configs/ur5.toml's; grid: its 125-pose plan of steps = 5)")
+    ap.add_argument("--mode", choices=("adaptive", "grid", "both"), default="adaptive", help="protocol.mode (default: "
+                    "adaptive, configs/ur5.toml's; grid: its 125-pose plan of steps = 5; both: grid, then adaptive, "
+                    "each serial and pipelined, in one run)")
     ap.add_argument("--steps", type=int, help="a shorter grid: protocol.steps (steps**3 orientations)")
     ap.add_argument("--max-acquisitions", type=int, help="a shorter adaptive protocol: protocol.max_acquisitions")
     args = ap.parse_args(argv)
@@ -196,32 +220,18 @@ def main(argv=None) -> int:
         print(f"{r['controller_version']:>8} {s['target_hz']:9.0f} {s['achieved_hz']:9.2f} {s['interval_sd_ms']:9.3f} "
               f"{s['interval_p99_ms']:8.3f} {s['interval_max_ms']:8.3f} {m['sim_motion_s_mean']:8.3f} "
               f"{m['overhead_ms_mean']:12.1f} {m['overhead_ms_sd']:6.1f} {m['max_error_mm']:7.4f}")
-    protocol = None
-    if not args.skip_protocol:
-        keys = f'mode = "{args.mode}"\n' + (f"steps = {args.steps}\n" if args.steps else "") + (
+    protocols = {}
+    modes = () if args.skip_protocol else ("grid", "adaptive") if args.mode == "both" else (args.mode,)
+    for mode in modes:
+        keys = f'mode = "{mode}"\n' + (f"steps = {args.steps}\n" if args.steps else "") + (
             f"max_acquisitions = {args.max_acquisitions}\n" if args.max_acquisitions else "")
-        protocol = bench_protocol(args.seed, args.host, keys)
-        print(f"\nprotocol of configs/ur5.toml ({' '.join(keys.split())}), seed {args.seed} | acquisitions | wall s | planned motion s | "
-              "X error deg (its SD) | X error mm (its SD) |")
-        print("|---|---|---|---|---|---|")
-        for name in ("serial", "ur_rtde", "direct"):
-            r = protocol[name]
-            print(f"| {name} | {r['n_acquisitions']} | {r['wall_s']:.1f} | {r['planned_motion_s']:.1f} | "
-                  f"{r['rotation_error_deg']:.3f} ({r['sd_rotation_deg']:.3f}) | "
-                  f"{r['translation_error_mm']:.3f} ({r['sd_translation_mm']:.3f}) |")
-        print("\nthrough ur_rtde | motions | profiles s | arm settling s | settle waits s | capture s | needed s "
-              "| protocol wall s | wall / needed |")
-        print("|---|---|---|---|---|---|---|---|---|")
-        for name in ("serial", "ur_rtde"):
-            r = protocol[name]
-            print(f"| {'pipeline' if r['pipeline'] else 'serial'} | {r['motions']} | {r['profile_s']:.1f} | "
-                  f"{r['arm_settle_s']:.1f} | {r['settle_wait_s']:.1f} | {r['capture_s']:.1f} | {r['needed_s']:.1f} | "
-                  f"{r['protocol_wall_s']:.1f} | {r['ratio']:.3f} |")
-        print(f"wall time through ur_rtde (pipeline) / direct: {protocol['wall_ratio']:.1f}; "
-              f"/ planned robot motion time: {protocol['wall_over_planned_motion']:.2f}")
+        protocols[mode] = protocol = bench_protocol(args.seed, args.host, keys)
+        print_protocol(protocol, keys, args.seed)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"results": results, "protocol": protocol}, indent=2))
+    # "protocol": the one mode's (null with --skip-protocol or --mode both); "protocols": every mode's, by mode
+    out.write_text(json.dumps({"results": results, "protocol": protocols.get(args.mode), "protocols": protocols},
+                              indent=2))
     print(f"wrote {out}")
     return 0
 
