@@ -22,6 +22,23 @@ ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.e
        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 
 
+#: the slowest test files, slowest first (each file's summed test time, fresh clone on 2 workers, 2026-12-22). The
+#: suite runs on 2 pytest-xdist workers taking whole files in collection order (scripts/test.sh: ``--dist
+#: loadfile --no-loadscope-reorder``); started first, no long file is left running alone at the end.
+SLOWEST_FIRST = (
+    "test_rehearsal_artefacts.py", "test_protocol.py", "test_recording.py", "test_faults.py", "test_wheel.py",
+    "test_adaptive.py", "test_study.py", "test_report.py", "test_pipeline.py", "test_bad_input.py",
+    "test_segmentation.py", "test_cli_calibrate.py", "test_run_lock.py", "test_tcp_run.py", "test_observability.py",
+    "test_ursim.py", "test_igtl.py", "test_calibration.py", "test_artefacts.py",
+)
+
+
+def pytest_collection_modifyitems(items) -> None:
+    """Collect the SLOWEST_FIRST files first, in that order (stable: tests keep their order within a file)."""
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 def run_cli(*args, cwd=ROOT, env=None, timeout=600) -> tuple[int, str, str]:
     """Run ``python -m mapcal.cli ARGS`` to the end; (exit status, stdout, stderr)."""
     proc = subprocess.run([sys.executable, "-m", "mapcal.cli", *map(str, args)], capture_output=True, text=True,
