@@ -75,6 +75,13 @@ class NoiseModel(Section):
                                       "range and axial measurement (a system delay the pipeline does not know: 1.48 mm "
                                       "per us in water), used where the calibration does not estimate that offset "
                                       "(calibration.nuisance): X's covariance then includes what it causes")
+    kinematic_dh_sd_m: float = Field(0.0, ge=0, le=0.01, description="prior SD of the arm's unknown DH length errors "
+                                     "(a and d of every joint; the residual of the factory kinematic calibration, fixed "
+                                     "for the arm: UR and the literature put a factory-calibrated arm's absolute "
+                                     "accuracy at a few tenths of a mm, docs/simulation.md \"Error sources\"); X's "
+                                     "covariance includes what it causes where the table has the joint readings")
+    kinematic_dh_sd_rad: float = Field(0.0, ge=0, le=0.01, description="the same for the DH angles (the joint zero "
+                                       "offsets and the twists alpha)")
 
 
 Nuisance = Literal["auto", "estimate", "fixed"]

@@ -39,8 +39,12 @@ def dh_table(robot: str | DH) -> DH:
 def dh_link_transforms(q: np.ndarray, robot: str | DH = "ur5") -> np.ndarray:
     """Per-link DH transforms, shape (..., 6, 4, 4): ``T[..., i]`` maps frame i+1 coordinates to frame i."""
     t = dh_table(robot)
-    q = np.asarray(q, dtype=float)
-    a, d, al = np.asarray(t.a), np.asarray(t.d), np.asarray(t.alpha)
+    return _links(np.asarray(q, dtype=float), np.asarray(t.a), np.asarray(t.d), np.asarray(t.alpha))
+
+
+def _links(q: np.ndarray, a: np.ndarray, d: np.ndarray, al: np.ndarray) -> np.ndarray:
+    """Per-link DH transforms (..., 6, 4, 4) for joint angles and DH columns broadcastable to (..., 6)."""
+    q, a, d, al = np.broadcast_arrays(q, a, d, al)
     ct, st = np.cos(q), np.sin(q)
     ca, sa = np.cos(al), np.sin(al)
     T = np.zeros(q.shape + (4, 4))
@@ -64,8 +68,22 @@ def fk_dh(q: np.ndarray, robot: str | DH = "ur5", all_frames: bool = False) -> n
 
     Vectorised over leading axes. With ``all_frames`` returns (..., 7, 4, 4): DH frames 0 (Base) to 6 (flange).
     """
-    links = dh_link_transforms(q, robot)
+    return _chain(dh_link_transforms(q, robot), all_frames)
+
+
+def _chain(links: np.ndarray, all_frames: bool = False) -> np.ndarray:
     out = [np.broadcast_to(np.eye(4), links.shape[:-3] + (4, 4))]
     for i in range(6):
         out.append(out[-1] @ links[..., i, :, :])
     return np.stack(out, axis=-3) if all_frames else out[-1]
+
+
+def fk_dh_perturbed(q: np.ndarray, robot: str | DH, delta: np.ndarray) -> np.ndarray:
+    """Flange pose(s) (..., 4, 4), metres, of an arm whose DH table is off by ``delta`` (..., 6, 4) = [δθ (rad),
+    δd (m), δa (m), δα (rad)] per joint, for joint readings ``q`` (..., 6) rad (broadcast against delta's leading
+    axes): fk_dh(q + δθ) with a + δa, d + δd, α + δα (the simulated arm's physical kinematics)."""
+    t = dh_table(robot)
+    delta = np.asarray(delta, dtype=float)
+    links = _links(np.asarray(q, dtype=float) + delta[..., 0], np.add(t.a, delta[..., 2]), np.add(t.d, delta[..., 1]),
+                   np.add(t.alpha, delta[..., 3]))
+    return _chain(links)

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from mapcal.config import CalibrationConfig, NoiseModel
 from mapcal.errors import InputError
+from mapcal.kinematics import fk_dh, fk_dh_perturbed
 
 from .geometry import apply
 from .invariants import recover_rolls
@@ -226,17 +227,54 @@ def fit_joint_nuisance(
     if noise.range_offset_sd_mm > 0 and 0 not in nuisance:  # an unknown system delay: the common offset
         cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, nuisance_jacobian(ms, x, c)[..., 0],
                                                    noise.range_offset_sd_mm)
+    if has_kinematics(obs, noise):  # the arm's DH residual: the same unknown error at every pose
+        derivative, sd = kinematic_derivative(obs, ms, x, c, noise)
+        cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, derivative, sd)
     return JointFit(x, c, nu, cov, chi2)
 
 
+def has_kinematics(obs: Observations, noise: NoiseModel) -> bool:
+    """True when X's covariance includes the arm's kinematic error: a DH prior SD is set and every row has its
+    joint readings."""
+    return (noise.kinematic_dh_sd_m > 0 or noise.kinematic_dh_sd_rad > 0) and obs.q is not None \
+        and bool(np.isfinite(obs.q).all())
+
+
+#: the DH error's parameters per joint, in mapcal.kinematics.fk_dh_perturbed's order, and whether each is an angle
+DH_PARAMETERS = ("theta_rad", "d_m", "a_m", "alpha_rad")
+_DH_IS_ANGLE = np.array([True, False, False, True])
+
+
+def kinematic_derivative(obs: Observations, ms: MeasurementSet, x, c, noise: NoiseModel,
+                         step: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3, 24) d(whitened residual)/d(DH error) at every row's joint readings ``obs.q``, and the (24,) prior SDs
+    (noise.kinematic_dh_sd_rad / _m), parameters ordered joint-major as DH_PARAMETERS. An error δ moves the true TCP
+    to Δ(q, δ)·B with Δ = fk_dh_perturbed(q, δ)·fk_dh(q)⁻¹ (Base frame; the TCP offset cancels), so the measurement is
+    the model at ΔB and the residual moves by -(res(ΔB) - res(B)): forward differences of ``step`` (m or rad),
+    batched over the 24 parameters."""
+    n = len(obs)
+    delta = (np.eye(24) * step).reshape(24, 1, 6, 4)
+    error = fk_dh_perturbed(obs.q[None], obs.robot, delta) @ np.linalg.inv(fk_dh(obs.q, obs.robot))  # (24, n, 4, 4) m
+    error[..., :3, 3] *= 1e3
+    moved = error @ obs.tcp_to_base_mm  # (24, n, 4, 4) mm
+    big = MeasurementSet(np.tile(ms.value, (24, 1)), np.tile(ms.weight, (24, 1)), np.tile(ms.uses_range, 24),
+                         moved[..., :3, :3].reshape(-1, 3, 3), moved[..., :3, 3].reshape(-1, 3))  # 24 copies, moved
+    res0, _ = residuals(ms, x, c)
+    res1, _ = residuals(big, x, c)
+    derivative = -(res1.reshape(24, n, 3) - res0) / step
+    sd = np.where(np.tile(_DH_IS_ANGLE, 6), noise.kinematic_dh_sd_rad, noise.kinematic_dh_sd_m)
+    return np.moveaxis(derivative, 0, -1), sd
+
+
 def consider_covariance(jac_w: np.ndarray, w: np.ndarray, h_inv: np.ndarray, derivative: np.ndarray,
-                        sd: float) -> np.ndarray:
-    """Covariance (k, k) of the fitted parameters caused by an unknown parameter u ~ N(0, sd²) that is not
-    estimated (a consider parameter): the solution's sensitivity d(theta)/du = -H^-1 J^T W dr/du (H^-1 the inverse
-    information, J the whitened Jacobian (3n, k), W the weights (3n,), ``derivative`` dr/du (n, 3)) times sd,
-    squared."""
-    sens = -h_inv @ (jac_w * w[:, None]).T @ derivative.ravel()
-    return np.outer(sens, sens) * sd**2
+                        sd) -> np.ndarray:
+    """Covariance (k, k) of the fitted parameters caused by unknown parameters u ~ N(0, diag(sd²)) that are not
+    estimated (consider parameters): S diag(sd²) S^T with the solution's sensitivity S = d(theta)/du = -H^-1 J^T W
+    dr/du (H^-1 the inverse information, J the whitened Jacobian (3n, k), W the weights (3n,), ``derivative`` dr/du
+    (n, 3) for one parameter or (n, 3, m) for m; ``sd`` a scalar or (m,))."""
+    d = derivative.reshape(jac_w.shape[0], -1)
+    sens = -h_inv @ (jac_w * w[:, None]).T @ d * np.asarray(sd, dtype=float)
+    return sens @ sens.T
 
 
 def range_scale_covariance(ms: MeasurementSet, x, c, jac_w: np.ndarray, w: np.ndarray, h_inv: np.ndarray,

@@ -4,6 +4,7 @@ target registration error. Points are reconstructed in Base, mm: ``T_base_tcp ·
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from .geometry import apply
 from .observations import Observations
@@ -49,3 +50,17 @@ def target_registration_error(estimate: np.ndarray, truth: np.ndarray, targets: 
     """TRE (mm) of an estimated image_to_tcp against the truth at image targets: ``|X_est p - X_true p|``."""
     targets = image_targets_mm() if targets is None else targets
     return {name: float(np.linalg.norm(apply(estimate, p) - apply(truth, p))) for name, p in targets.items()}
+
+
+def x_error_vector(image_to_tcp: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(6,) error of X in its covariance's convention: [rotation vector (rad, TCP frame, left: X = exp(e) truth),
+    translation (mm)]."""
+    rot = Rotation.from_matrix(image_to_tcp[:3, :3] @ truth[:3, :3].T).as_rotvec()
+    return np.concatenate([rot, image_to_tcp[:3, 3] - truth[:3, 3]])
+
+
+def mahalanobis_d2(image_to_tcp: np.ndarray, truth: np.ndarray, covariance: np.ndarray) -> float:
+    """Squared Mahalanobis distance of X's error (x_error_vector) under its reported (6, 6) covariance: inside the
+    95 % ellipsoid when at most chi2(6) 0.95 = 12.59."""
+    e = x_error_vector(image_to_tcp, truth)
+    return float(e @ np.linalg.solve(covariance, e))

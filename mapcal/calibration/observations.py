@@ -39,6 +39,8 @@ class Observations:
     range_mm:  (n,) distance from the linear array's axis, sqrt(y^2 + z^2), mm
     midplane_flag: (n,) bool, which rows are midplane rows, or None for a table that does not say (then the
                legacy rule of ``midplane``)
+    q:         (n, 6) the arm's joint readings (rad) at each row, or None (a table without them: the CSV file)
+    robot:     the arm those readings are of (a mapcal.kinematics.TABLES name), None without ``q``
     """
 
     pose: np.ndarray
@@ -47,20 +49,27 @@ class Observations:
     image_mm: np.ndarray
     range_mm: np.ndarray
     midplane_flag: np.ndarray | None = None
+    q: np.ndarray | None = None
+    robot: str | None = None
 
     def __post_init__(self):
         n = len(self.pose)
         shapes = {"point": (n,), "tcp_pose": (n, 6), "image_mm": (n, 3), "range_mm": (n,)}
         if self.midplane_flag is not None:
             shapes["midplane_flag"] = (n,)
+        if self.q is not None:
+            shapes["q"] = (n, 6)
+            if self.robot is None:
+                raise ValueError("Observations.q needs the robot whose joint readings they are")
         for name, shape in shapes.items():
             if np.shape(getattr(self, name)) != shape:
                 raise ValueError(f"Observations.{name} has shape {np.shape(getattr(self, name))}, expected {shape}")
 
     @classmethod
-    def build(cls, pose, point, tcp_pose, image_mm, range_mm=None, midplane=None) -> "Observations":
+    def build(cls, pose, point, tcp_pose, image_mm, range_mm=None, midplane=None, q=None, robot=None) -> "Observations":
         """Build from arrays; ``range_mm`` defaults to sqrt(y^2 + z^2) where both are known; ``midplane`` (n,) bool
-        marks the midplane rows (None: the legacy rule, see ``Observations.midplane``)."""
+        marks the midplane rows (None: the legacy rule, see ``Observations.midplane``); ``q`` (n, 6) rad the joint
+        readings of ``robot`` (or None)."""
         image_mm = np.asarray(image_mm, dtype=float).reshape(-1, 3)
         derived = np.hypot(image_mm[:, 1], image_mm[:, 2])
         if range_mm is None:
@@ -74,6 +83,8 @@ class Observations:
             image_mm,
             range_mm,
             None if midplane is None else np.asarray(midplane, dtype=bool).reshape(-1),
+            None if q is None else np.asarray(q, dtype=float).reshape(-1, 6),
+            None if q is None else robot,
         )
 
     def __len__(self) -> int:
@@ -105,7 +116,9 @@ class Observations:
 
     def subset(self, mask) -> "Observations":
         flag = None if self.midplane_flag is None else self.midplane_flag[mask]
-        return Observations(self.pose[mask], self.point[mask], self.tcp_pose[mask], self.image_mm[mask], self.range_mm[mask], flag)
+        q = None if self.q is None else self.q[mask]
+        return Observations(self.pose[mask], self.point[mask], self.tcp_pose[mask], self.image_mm[mask],
+                            self.range_mm[mask], flag, q, self.robot)
 
     def select_poses(self, pose_ids) -> "Observations":
         return self.subset(np.isin(self.pose, pose_ids))

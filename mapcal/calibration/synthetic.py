@@ -11,7 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mapcal.config import NoiseModel
+from mapcal.config import HOME_Q, NoiseModel
+from mapcal.kinematics import fk_dh, fk_dh_perturbed
 
 from .geometry import apply, invert, make_transform, transform_to_pose
 from .observations import Observations
@@ -78,6 +79,8 @@ def simulate(
     midplane: tuple[int, int] = (0, 0),
     tcp_noise_mm: float = 0.0,
     tcp_noise_deg: float = 0.0,
+    dh_delta: np.ndarray | None = None,
+    robot: str = "ur5",
 ) -> tuple[Observations, SyntheticTruth]:
     """Simulate ``len(rotations)`` pose groups of ``len(offsets_mm)`` acquisitions each.
 
@@ -86,6 +89,9 @@ def simulate(
     acquisition. ``noise`` adds Gaussian measurement noise (None: noise-free). ``array`` is "biplane" (lateral,
     axial, elevation) or "linear" (lateral, range; the acquisition ``midplane = (group, point)`` is placed in
     the midplane and reported with elevation 0). ``tcp_noise_mm`` / ``tcp_noise_deg`` (SD per axis) perturb the recorded TCP pose (robot error).
+    ``dh_delta`` (6, 4) (bi-plane only): the arm (``robot``, the TCP at its flange) has this DH error
+    (mapcal.kinematics.fk_dh_perturbed): the table records the joint readings q that put the nominal arm at each
+    planned pose and that pose, while the image sees the element from the pose the perturbed arm reaches at q.
     """
     if array not in ("biplane", "linear"):
         raise ValueError(f"array must be 'biplane' or 'linear', not {array!r}")
@@ -113,6 +119,12 @@ def simulate(
     point_id = np.tile(np.arange(n_points), n_groups)
     p_true = p_true.reshape(-1, 3)
     recorded = tcp_to_base.reshape(-1, 4, 4).copy()
+    q = None
+    if dh_delta is not None:
+        q = joint_readings(recorded, robot)
+        error = fk_dh_perturbed(q, robot, dh_delta) @ invert(fk_dh(q, robot))  # Base frame, m
+        error[:, :3, 3] *= 1e3
+        p_true = apply(invert(error @ recorded @ image_to_tcp), c)
     if tcp_noise_mm or tcp_noise_deg:
         drot = Rotation.from_rotvec(rng.normal(scale=np.radians(tcp_noise_deg), size=(len(recorded), 3)))
         recorded[:, :3, :3] = drot.as_matrix() @ recorded[:, :3, :3]
@@ -131,5 +143,29 @@ def simulate(
         meas[i0, 1], meas[i0, 2] = rng_mm[i0], 0.0  # the midplane row: elevation reported as 0
         obs = Observations.build(pose_id, point_id, tcp_pose, meas, rng_mm, midplane=np.arange(len(meas)) == i0)
     else:
-        obs = Observations.build(pose_id, point_id, tcp_pose, meas, midplane=np.zeros(len(meas), bool))
+        obs = Observations.build(pose_id, point_id, tcp_pose, meas, midplane=np.zeros(len(meas), bool), q=q,
+                                 robot=robot)
     return obs, SyntheticTruth(np.asarray(image_to_tcp, dtype=float), c, p_true)
+
+
+def joint_readings(tcp_to_base_mm: np.ndarray, robot: str = "ur5", iterations: int = 30) -> np.ndarray:
+    """(n, 6) joint angles (rad) that put the nominal arm's flange at each pose (n, 4, 4) mm: Newton steps on
+    fk_dh from the arm's home (the branch nearest it); ValueError if a pose is not reached to 1e-9 m."""
+    target = np.asarray(tcp_to_base_mm, dtype=float)
+    q = np.tile(np.asarray(HOME_Q[robot]), (len(target), 1))
+    h = 1e-7
+
+    def pose_error(f):  # (..., 6): position (m), rotation vector (rad), target relative to f
+        rot = Rotation.from_matrix((target[:, :3, :3] @ np.swapaxes(f[..., :3, :3], -1, -2)).reshape(-1, 3, 3))
+        return np.concatenate([target[:, :3, 3] / 1e3 - f[..., :3, 3], rot.as_rotvec().reshape(f.shape[:-2] + (3,))], -1)
+
+    for _ in range(iterations):
+        err = pose_error(fk_dh(q, robot))
+        if np.abs(err).max() < 1e-12:
+            break
+        moved = fk_dh(q[:, None, :] + h * np.eye(6), robot)  # (n, 6, 4, 4)
+        jac = (err[:, None, :] - np.stack([pose_error(moved[:, k]) for k in range(6)], axis=1)) / h  # (n, 6 q, 6)
+        q = q + np.linalg.solve(np.swapaxes(jac, 1, 2), err[..., None])[..., 0]
+    if np.abs(pose_error(fk_dh(q, robot))).max() > 1e-9:
+        raise ValueError(f"the {robot} cannot reach every pose (inverse kinematics did not converge)")
+    return q

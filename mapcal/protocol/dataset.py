@@ -569,10 +569,11 @@ class RunDirectory:
         A damaged file raises InputError naming it; nothing is skipped."""
         return [self._load(i, file, rf) for i, file in self._files()]
 
-    def observations(self, include_failed: bool = False) -> Observations:
+    def observations(self, include_failed: bool = False, robot: str | None = None) -> Observations:
         """The observations table (docs/formats.md) of the ok acquisitions, in index order: pose = group, point,
-        TCP pose, image_mm (NaN where unknown), range_mm. ``include_failed`` also keeps the rows without an
-        arrival (all-NaN image; not valid for the CSV table)."""
+        TCP pose, image_mm (NaN where unknown), range_mm; with ``robot`` (the arm's mapcal.kinematics name) also
+        the joint readings q. ``include_failed`` also keeps the rows without an arrival (all-NaN image; not valid
+        for the CSV table)."""
         from mapcal.calibration.observations import Observations  # scipy: only when needed
 
         rows = [a for a in self.acquisitions(rf=False) if a.ok or include_failed]
@@ -582,6 +583,7 @@ class RunDirectory:
             np.array([a.image_mm for a in rows], dtype=float).reshape(-1, 3),
             np.array([a.range_mm for a in rows], dtype=float),
             np.zeros(len(rows), bool),  # acquisitions are bi-plane or linear-array rows; midplane rows come from midplane.json
+            None if robot is None else np.array([a.q for a in rows], dtype=float).reshape(-1, 6), robot,
         )
 
     def export_observations(self, path=None) -> Path:

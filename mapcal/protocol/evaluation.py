@@ -7,7 +7,8 @@ import numpy as np
 
 from mapcal.calibration.estimators import METHODS, calibrate
 from mapcal.calibration.geometry import transform_error
-from mapcal.calibration.metrics import accuracy, precision, reconstruct_in_base, target_registration_error
+from mapcal.calibration.metrics import (accuracy, mahalanobis_d2, precision, reconstruct_in_base,
+                                       target_registration_error)
 from mapcal.calibration.observations import Observations, write_observations_csv
 from mapcal.config import Config
 from mapcal.protocol.dataset import RunDirectory
@@ -43,6 +44,8 @@ def evaluate(obs: Observations, config: Config, truth: dict | None, seed: int) -
             rot, t = transform_error(result.image_to_tcp, truth_x)
             entry.update(rotation_error_deg=rot, translation_error_mm=t,
                          tre_mm=target_registration_error(result.image_to_tcp, truth_x))
+            if result.covariance is not None:  # where the truth lies in the reported covariance (issue 19)
+                entry["error_d2"] = mahalanobis_d2(result.image_to_tcp, truth_x, result.covariance)
         methods[name] = entry
     if cfg.method not in results:
         entry = methods[cfg.method]
@@ -102,11 +105,12 @@ def residual_figure(path, obs: Observations, result, title: str) -> None:
     plt.close(fig)
 
 
-def run_observations(run: RunDirectory) -> Observations:
+def run_observations(run: RunDirectory, robot: str | None = None) -> Observations:
     """The run's observations table: every acquisition that found the element, plus the midplane rows the
     midplane searches left (``midplane.json``), as one more pose group (they are pure translations of the
-    reference pose) with elevation 0 and axial = range."""
-    obs = run.observations()
+    reference pose) with elevation 0 and axial = range. With ``robot`` (the arm, a mapcal.kinematics name) the
+    rows carry their joint readings (for X's kinematic consider term; a midplane row without them: none do)."""
+    obs = run.observations(robot=robot)
     if not (run.path / "midplane.json").exists():
         return obs
     rows = run.read_json("midplane.json").get("rows") or []
@@ -117,10 +121,13 @@ def run_observations(run: RunDirectory) -> Observations:
     group = int(Plan.from_json(run.read_json("plan.json")).group.max()) + 1  # after every planned orientation
     rng = np.array([r["range_mm"] for r in rows])
     image = np.column_stack([[r["lateral_mm"] for r in rows], rng, np.zeros(len(rows))])
+    q = None
+    if robot is not None and all(r.get("q") is not None for r in rows):
+        q = np.concatenate([obs.q.reshape(-1, 6), [r["q"] for r in rows]])
     return Observations.build(
         np.concatenate([obs.pose, np.full(len(rows), group)]), np.concatenate([obs.point, np.arange(len(rows))]),
         np.concatenate([obs.tcp_pose, [r["tcp_pose"] for r in rows]]), np.concatenate([obs.image_mm, image]),
-        np.concatenate([obs.range_mm, rng]), np.concatenate([obs.midplane, np.ones(len(rows), bool)]))
+        np.concatenate([obs.range_mm, rng]), np.concatenate([obs.midplane, np.ones(len(rows), bool)]), q, robot)
 
 
 def report_run(run: RunDirectory, config: Config, recorder=None, *, rig_frames=None) -> dict:
@@ -130,7 +137,7 @@ def report_run(run: RunDirectory, config: Config, recorder=None, *, rig_frames=N
     pictures for the report (the simulated rig's; None: none)."""
     from mapcal.outputs.report import write_report
 
-    obs = run_observations(run)
+    obs = run_observations(run, config.rig.arm_model())
     write_observations_csv(run.path / "observations.csv", obs)
     if len(obs) == 0:
         raise InputError("no acquisition found the element: nothing to calibrate (check the element and SNR)")
