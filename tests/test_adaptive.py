@@ -33,8 +33,11 @@ RESEARCH = {"adaptive_lateral_mm": [-14.0, 14.0], "adaptive_span_mm": 1.0}  # tw
 
 
 def sim_config(midplane=None, **protocol):
-    """configs/sim.toml with ``protocol`` and ``midplane`` overrides, recording and sequence off."""
+    """configs/sim.toml with ``protocol`` and ``midplane`` overrides, recording and sequence off, and the encoders
+    not quantised (these tests check the protocol's poses to a few um; 2^18 counts per turn move the reported TCP
+    by ~7 um RMS)."""
     data = tomllib.loads((ROOT / "configs" / "sim.toml").read_text())
+    data["simulation"].pop("encoder_counts_per_turn", None)
     data["protocol"].update(protocol)
     data["midplane"].update(midplane or {})
     data["recording"]["enabled"] = False
@@ -187,7 +190,10 @@ def test_the_design_criterion_is_the_fits_covariance(reference):
     run = RunDirectory.open(path)
     midplane = json.loads((path / "midplane.json").read_text())
     obs = online_observations(run.acquisitions(rf=False), midplane["rows"])
-    est = fit_estimate(obs, config.calibration)
+    # the criterion carries the scale's consider term, not the system delay's (sim.toml's range_offset_sd_mm: a
+    # constant along X's axial translation that no group reduces), so the fit it is compared with has no delay prior
+    noise = config.calibration.noise.model_copy(update={"range_offset_sd_mm": 0.0})
+    est = fit_estimate(obs, config.calibration.model_copy(update={"noise": noise}))
     k = 1.0 / est.chi2
     sd = config.calibration.noise.range_scale_sd
     assert sd > 0
