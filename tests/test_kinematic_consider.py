@@ -72,3 +72,17 @@ def test_the_perturbed_kinematics_are_the_simulated_arms():
     np.testing.assert_allclose(fk_dh_perturbed(q, "ur5", delta), fk_dh(q + delta[:, 0], perturbed_dh(UR5, delta)),
                                atol=1e-15)
     np.testing.assert_allclose(fk_dh_perturbed(q, "ur5", np.zeros((6, 4))), fk_dh(q, "ur5"), atol=1e-15)
+
+
+def test_the_joint_readings_survive_the_observations_table(tmp_path):
+    """A run's observations.csv keeps q (columns q0-q5): calibrating the table read back with the arm's name gives
+    the same covariance, the kinematic term included; read without it, the term is gone."""
+    from mapcal.calibration.observations import read_observations_csv, write_observations_csv
+
+    obs = _table(1)
+    write_observations_csv(tmp_path / "obs.csv", obs)
+    back = read_observations_csv(tmp_path / "obs.csv", robot="ur5")
+    np.testing.assert_array_equal(back.q, obs.q)
+    cov, cov_back = (calibrate(o, _config(SD), "ml").covariance for o in (obs, back))
+    np.testing.assert_allclose(cov_back, cov, rtol=1e-9)
+    assert read_observations_csv(tmp_path / "obs.csv").q is None

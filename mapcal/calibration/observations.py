@@ -22,6 +22,7 @@ IMAGE_COLUMNS = ("lateral_mm", "axial_mm", "elevation_mm")
 REQUIRED_COLUMNS = ("pose", "point", *TCP_COLUMNS, "lateral_mm")
 ALL_COLUMNS = (*REQUIRED_COLUMNS, "axial_mm", "elevation_mm", "range_mm")
 MIDPLANE_COLUMN = "midplane"  # optional: 1 for a midplane row, 0 for any other
+Q_COLUMNS = tuple(f"q{i}" for i in range(6))  # optional: the arm's joint readings (rad), every row
 
 #: two acquisitions of one pose group may differ in TCP orientation by at most this much (deg); more means
 #: the robot did not make a pure translation and the virtual phantom would be wrong.
@@ -161,8 +162,9 @@ def _parse_cell(text: str, column: str, row: int) -> float:
     return value
 
 
-def read_observations_csv(path: str | os.PathLike) -> Observations:
-    """Read an observations table (docs/formats.md). Raises InputError naming the problem."""
+def read_observations_csv(path: str | os.PathLike, robot: str | None = None) -> Observations:
+    """Read an observations table (docs/formats.md); with ``robot`` (the arm, a mapcal.kinematics name) also its
+    joint-reading columns q0-q5 where the table has them. Raises InputError naming the problem."""
     path = input_file(path, "observations file")
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -239,7 +241,13 @@ def read_observations_csv(path: str | os.PathLike) -> Observations:
             raise InputError(f"row {int(np.flatnonzero(flat)[0]) + 2}: a midplane row (midplane = 1) needs axial_mm "
                              "and elevation_mm (axial = range, elevation 0)")
     _refuse_duplicates(values, path)
-    return Observations.build(values["pose"], values["point"], tcp, image, values["range_mm"], midplane)
+    q = None
+    if robot is not None and all(c in header for c in Q_COLUMNS):
+        q = np.array([[_parse_cell(r[header.index(c)], c, i) for c in Q_COLUMNS] for i, r in enumerate(rows, start=2)])
+        if np.isnan(q).any():
+            raise InputError(f"row {int(np.flatnonzero(np.isnan(q).any(axis=1))[0]) + 2}: a q0-q5 cell is empty; "
+                             "a table with joint readings has them in every row")
+    return Observations.build(values["pose"], values["point"], tcp, image, values["range_mm"], midplane, q, robot)
 
 
 def r_cell(rows: list, header: list, row: int, column: str) -> str:
@@ -263,13 +271,15 @@ def _refuse_duplicates(values: dict, path: Path) -> None:
 def observations_to_csv_text(obs: Observations) -> str:
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(["pose", "point", *TCP_COLUMNS, *IMAGE_COLUMNS, "range_mm", MIDPLANE_COLUMN])
+    writer.writerow(["pose", "point", *TCP_COLUMNS, *IMAGE_COLUMNS, "range_mm", MIDPLANE_COLUMN,
+                     *(Q_COLUMNS if obs.q is not None else ())])
     midplane = obs.midplane
     for i in range(len(obs)):
         cells = [str(int(obs.pose[i])), str(int(obs.point[i]))]
         cells += [repr(float(v)) for v in obs.tcp_pose[i]]
         cells += ["" if np.isnan(v) else repr(float(v)) for v in (*obs.image_mm[i], obs.range_mm[i])]
         cells.append("1" if midplane[i] else "0")
+        cells += [] if obs.q is None else [repr(float(v)) for v in obs.q[i]]
         writer.writerow(cells)
     return out.getvalue()
 

@@ -35,8 +35,9 @@ def calibrate_command(args) -> int:
         return 0
     if args.out:
         output_file(args.out)
-    cfg = load_config(args.config).calibration
-    obs = read_observations_csv(_observations_path(args))
+    config = load_config(args.config)
+    cfg = config.calibration
+    obs = read_observations_csv(_observations_path(args), robot=config.rig.arm_model())  # the arm of its q columns
     result = calibrate(obs, cfg, args.method)
     doc = result.to_json()
     if args.out:
