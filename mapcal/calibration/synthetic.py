@@ -89,7 +89,7 @@ def simulate(
     acquisition. ``noise`` adds Gaussian measurement noise (None: noise-free). ``array`` is "biplane" (lateral,
     axial, elevation) or "linear" (lateral, range; the acquisition ``midplane = (group, point)`` is placed in
     the midplane and reported with elevation 0). ``tcp_noise_mm`` / ``tcp_noise_deg`` (SD per axis) perturb the recorded TCP pose (robot error).
-    ``dh_delta`` (6, 4) (bi-plane only): the arm (``robot``, the TCP at its flange) has this DH error
+    ``dh_delta`` (6, 4): the arm (``robot``, the TCP at its flange) has this DH error
     (mapcal.kinematics.fk_dh_perturbed): the table records the joint readings q that put the nominal arm at each
     planned pose and that pose, while the image sees the element from the pose the perturbed arm reaches at q.
     """
@@ -141,7 +141,8 @@ def simulate(
         meas[:, 1:] = np.nan
         i0 = midplane[0] * n_points + midplane[1]
         meas[i0, 1], meas[i0, 2] = rng_mm[i0], 0.0  # the midplane row: elevation reported as 0
-        obs = Observations.build(pose_id, point_id, tcp_pose, meas, rng_mm, midplane=np.arange(len(meas)) == i0)
+        obs = Observations.build(pose_id, point_id, tcp_pose, meas, rng_mm, midplane=np.arange(len(meas)) == i0, q=q,
+                                 robot=robot)
     else:
         obs = Observations.build(pose_id, point_id, tcp_pose, meas, midplane=np.zeros(len(meas), bool), q=q,
                                  robot=robot)
