@@ -22,6 +22,7 @@ IMAGE_COLUMNS = ("lateral_mm", "axial_mm", "elevation_mm")
 REQUIRED_COLUMNS = ("pose", "point", *TCP_COLUMNS, "lateral_mm")
 ALL_COLUMNS = (*REQUIRED_COLUMNS, "axial_mm", "elevation_mm", "range_mm")
 MIDPLANE_COLUMN = "midplane"  # optional: 1 for a midplane row, 0 for any other
+Q_COLUMNS = tuple(f"q{i}" for i in range(6))  # optional: the arm's joint readings (rad), every row
 
 #: two acquisitions of one pose group may differ in TCP orientation by at most this much (deg); more means
 #: the robot did not make a pure translation and the virtual phantom would be wrong.
@@ -39,6 +40,8 @@ class Observations:
     range_mm:  (n,) distance from the linear array's axis, sqrt(y^2 + z^2), mm
     midplane_flag: (n,) bool, which rows are midplane rows, or None for a table that does not say (then the
                legacy rule of ``midplane``)
+    q:         (n, 6) the arm's joint readings (rad) at each row, or None (a table without them: the CSV file)
+    robot:     the arm those readings are of (a mapcal.kinematics.TABLES name), None without ``q``
     """
 
     pose: np.ndarray
@@ -47,20 +50,27 @@ class Observations:
     image_mm: np.ndarray
     range_mm: np.ndarray
     midplane_flag: np.ndarray | None = None
+    q: np.ndarray | None = None
+    robot: str | None = None
 
     def __post_init__(self):
         n = len(self.pose)
         shapes = {"point": (n,), "tcp_pose": (n, 6), "image_mm": (n, 3), "range_mm": (n,)}
         if self.midplane_flag is not None:
             shapes["midplane_flag"] = (n,)
+        if self.q is not None:
+            shapes["q"] = (n, 6)
+            if self.robot is None:
+                raise ValueError("Observations.q needs the robot whose joint readings they are")
         for name, shape in shapes.items():
             if np.shape(getattr(self, name)) != shape:
                 raise ValueError(f"Observations.{name} has shape {np.shape(getattr(self, name))}, expected {shape}")
 
     @classmethod
-    def build(cls, pose, point, tcp_pose, image_mm, range_mm=None, midplane=None) -> "Observations":
+    def build(cls, pose, point, tcp_pose, image_mm, range_mm=None, midplane=None, q=None, robot=None) -> "Observations":
         """Build from arrays; ``range_mm`` defaults to sqrt(y^2 + z^2) where both are known; ``midplane`` (n,) bool
-        marks the midplane rows (None: the legacy rule, see ``Observations.midplane``)."""
+        marks the midplane rows (None: the legacy rule, see ``Observations.midplane``); ``q`` (n, 6) rad the joint
+        readings of ``robot`` (or None)."""
         image_mm = np.asarray(image_mm, dtype=float).reshape(-1, 3)
         derived = np.hypot(image_mm[:, 1], image_mm[:, 2])
         if range_mm is None:
@@ -74,6 +84,8 @@ class Observations:
             image_mm,
             range_mm,
             None if midplane is None else np.asarray(midplane, dtype=bool).reshape(-1),
+            None if q is None else np.asarray(q, dtype=float).reshape(-1, 6),
+            None if q is None else robot,
         )
 
     def __len__(self) -> int:
@@ -105,7 +117,9 @@ class Observations:
 
     def subset(self, mask) -> "Observations":
         flag = None if self.midplane_flag is None else self.midplane_flag[mask]
-        return Observations(self.pose[mask], self.point[mask], self.tcp_pose[mask], self.image_mm[mask], self.range_mm[mask], flag)
+        q = None if self.q is None else self.q[mask]
+        return Observations(self.pose[mask], self.point[mask], self.tcp_pose[mask], self.image_mm[mask],
+                            self.range_mm[mask], flag, q, self.robot)
 
     def select_poses(self, pose_ids) -> "Observations":
         return self.subset(np.isin(self.pose, pose_ids))
@@ -148,8 +162,9 @@ def _parse_cell(text: str, column: str, row: int) -> float:
     return value
 
 
-def read_observations_csv(path: str | os.PathLike) -> Observations:
-    """Read an observations table (docs/formats.md). Raises InputError naming the problem."""
+def read_observations_csv(path: str | os.PathLike, robot: str | None = None) -> Observations:
+    """Read an observations table (docs/formats.md); with ``robot`` (the arm, a mapcal.kinematics name) also its
+    joint-reading columns q0-q5 where the table has them. Raises InputError naming the problem."""
     path = input_file(path, "observations file")
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -226,7 +241,13 @@ def read_observations_csv(path: str | os.PathLike) -> Observations:
             raise InputError(f"row {int(np.flatnonzero(flat)[0]) + 2}: a midplane row (midplane = 1) needs axial_mm "
                              "and elevation_mm (axial = range, elevation 0)")
     _refuse_duplicates(values, path)
-    return Observations.build(values["pose"], values["point"], tcp, image, values["range_mm"], midplane)
+    q = None
+    if robot is not None and all(c in header for c in Q_COLUMNS):
+        q = np.array([[_parse_cell(r[header.index(c)], c, i) for c in Q_COLUMNS] for i, r in enumerate(rows, start=2)])
+        if np.isnan(q).any():
+            raise InputError(f"row {int(np.flatnonzero(np.isnan(q).any(axis=1))[0]) + 2}: a q0-q5 cell is empty; "
+                             "a table with joint readings has them in every row")
+    return Observations.build(values["pose"], values["point"], tcp, image, values["range_mm"], midplane, q, robot)
 
 
 def r_cell(rows: list, header: list, row: int, column: str) -> str:
@@ -250,13 +271,15 @@ def _refuse_duplicates(values: dict, path: Path) -> None:
 def observations_to_csv_text(obs: Observations) -> str:
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(["pose", "point", *TCP_COLUMNS, *IMAGE_COLUMNS, "range_mm", MIDPLANE_COLUMN])
+    writer.writerow(["pose", "point", *TCP_COLUMNS, *IMAGE_COLUMNS, "range_mm", MIDPLANE_COLUMN,
+                     *(Q_COLUMNS if obs.q is not None else ())])
     midplane = obs.midplane
     for i in range(len(obs)):
         cells = [str(int(obs.pose[i])), str(int(obs.point[i]))]
         cells += [repr(float(v)) for v in obs.tcp_pose[i]]
         cells += ["" if np.isnan(v) else repr(float(v)) for v in (*obs.image_mm[i], obs.range_mm[i])]
         cells.append("1" if midplane[i] else "0")
+        cells += [] if obs.q is None else [repr(float(v)) for v in obs.q[i]]
         writer.writerow(cells)
     return out.getvalue()
 
