@@ -1,13 +1,9 @@
 """The default rehearsal (configs/sim.toml: the adaptive protocol, every realistic channel-data artefact on: PZT
-ringing, reverberation, post/floor/wall echoes, the holder rim's shadow, feed-through, channel spreads; and issue
-19's error sources: the arm's DH residual, the system delay, the probe's tolerances) meets its X goal on 5 seeds: X
-against truth within 0.5 mm and 0.3 deg (issue 19's goal with the sources on; issue 16's 0.3 mm and 0.2 deg was set
-on the clean rig: with the sources seed 4 gave 0.32 mm, 0.16 mm with the arm's DH error taken out of its poses) and
-inside the 95 % ellipsoid of the covariance the ML reports in at least 4 of the 5 seeds (at a true 95 %, 2 or more
-of 5 outside has a chance of 2.3 %), as the rehearsal's evaluation reports it; at least 95 % of its acquisitions
-find the element, and the ML's error over the seeds stays within 1.3x the SD it reports (issue 17). With the mount
-10 mm and 10 deg off its CAD pose the adaptive run meets the same X goal; the grid run's usable fraction there is
-printed beside it.
+ringing, reverberation, post/floor/wall echoes, the holder rim's shadow, feed-through, channel spreads) meets its
+X goal on 5 seeds: X against truth within 0.3 mm and 0.2 deg, as the rehearsal's evaluation reports it (issue 16);
+at least 95 % of its acquisitions find the element, and the ML's error over the seeds stays within 1.3x the SD it
+reports (issue 17). With the mount 10 mm and 10 deg off its CAD pose the adaptive run meets the same X goal; the
+grid run's usable fraction there is printed beside it.
 
 Where the element is tilted away, the holder's rim shadows the direct wave and the post echo is the stronger
 arrival; an acquisition whose localisation is then an echo (> 1 mm off the truth, checked here against
@@ -24,7 +20,6 @@ import time
 
 import numpy as np
 import pytest
-from scipy.stats import chi2
 
 from conftest import ENV, ROOT
 from mapcal.calibration.geometry import apply, invert
@@ -35,7 +30,6 @@ pytestmark = pytest.mark.slow
 
 SEEDS = (0, 1, 2, 3, 4)
 PARALLEL = 2
-ROTATION_GOAL_DEG, TRANSLATION_GOAL_MM = 0.3, 0.5  # issue 19, every error source on
 
 
 def _rehearse_all(base, jobs=None) -> dict:
@@ -63,14 +57,13 @@ def test_default_rehearsal_with_artefacts_meets_the_x_goal_on_5_seeds(tmp_path):
     t0 = time.perf_counter()
     runs = _rehearse_all(tmp_path)
     wall = time.perf_counter() - t0
-    errors, excluded, found, sds, d2 = {}, {}, {}, {}, {}
+    errors, excluded, found, sds = {}, {}, {}, {}
     for name, (code, out, err) in sorted(runs.items()):
         seed = int(name[1:])
         assert code == 0, f"seed {seed}: {err.strip().splitlines()[-1] if err.strip() else out}"
         run = tmp_path / name
         ml = json.loads((run / "evaluation.json").read_text())["methods"]["ml"]
         errors[seed] = (ml["rotation_error_deg"], ml["translation_error_mm"])
-        d2[seed] = ml["error_d2"]
         found[seed] = _found_fraction(run)
         cal = json.loads((run / "calibration.json").read_text())
         cov = np.asarray(cal["covariance"])
@@ -84,12 +77,11 @@ def test_default_rehearsal_with_artefacts_meets_the_x_goal_on_5_seeds(tmp_path):
         assert gross <= named, (seed, gross - named)
         assert len(named - gross) <= 0.02 * cal["n_acquisitions"], (seed, named - gross)
         excluded[seed] = (len(gross), cal["n_excluded"])
-    print(f"\n5 rehearsals in {wall:.0f} s; X errors (deg, mm) {errors}; reported SDs {sds}; d2 {d2}; found "
-          f"{found}; (gross rows, excluded) {excluded}")
+    print(f"\n5 rehearsals in {wall:.0f} s; X errors (deg, mm) {errors}; reported SDs {sds}; found {found}; "
+          f"(gross rows, excluded) {excluded}")
     rot = np.array([e[0] for e in errors.values()])
     t = np.array([e[1] for e in errors.values()])
-    assert np.all(rot < ROTATION_GOAL_DEG) and np.all(t < TRANSLATION_GOAL_MM), errors
-    assert sum(v > chi2.ppf(0.95, 6) for v in d2.values()) <= 1, d2  # measured 4.6, 7.4, 6.9, 19.2, 9.0
+    assert np.all(rot < 0.2) and np.all(t < 0.3), errors
     assert min(found.values()) >= 0.95, found
     # the stopping rule is honest: RMS error over the seeds within 1.3x the RMS of the SDs the ML reported
     # (measured 0.99 and 0.99; with a 3-deg warm-up the same seeds gave 1.28 and 1.38: five seeds are few)
@@ -125,7 +117,7 @@ def test_adaptive_run_meets_the_x_goal_with_the_mount_10_mm_and_10_deg_off(tmp_p
         grid_text = f"grid: failed ({g_err.strip().splitlines()[-1] if g_err.strip() else 'no message'})"
     print(f"\nmount 10 mm / 10 deg, seed 0: adaptive found {_found_fraction(tmp_path / 'adaptive'):.1%}, X error "
           f"{ml['rotation_error_deg']:.3f} deg, {ml['translation_error_mm']:.3f} mm; {grid_text}")
-    assert ml["rotation_error_deg"] < ROTATION_GOAL_DEG and ml["translation_error_mm"] < TRANSLATION_GOAL_MM, ml
+    assert ml["rotation_error_deg"] < 0.2 and ml["translation_error_mm"] < 0.3, ml
 
 
 def _found_fraction(run) -> float:
