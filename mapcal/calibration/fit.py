@@ -293,13 +293,6 @@ def consider_covariance(jac_w: np.ndarray, w: np.ndarray, h_inv: np.ndarray, der
     return sens @ sens.T
 
 
-def range_scale_covariance(ms: MeasurementSet, x, c, jac_w: np.ndarray, w: np.ndarray, h_inv: np.ndarray,
-                           scale_sd: float) -> np.ndarray:
-    """:func:`consider_covariance` of an unknown common scale (1 + s), s ~ N(0, scale_sd²), of every slot-1
-    measurement (range, axial)."""
-    return consider_covariance(jac_w, w, h_inv, range_scale_derivative(ms, x, c), scale_sd)
-
-
 def range_scale_derivative(ms: MeasurementSet, x, c) -> np.ndarray:
     """(n, 3) d(whitened residual)/ds for a common scale (1 + s) of the slot-1 measurements (range, axial): a
     measurement (1 + s)·model moves its residual by -w·model·ds; 0 in the other slots."""

@@ -56,7 +56,7 @@ class Estimate:
     c: np.ndarray
     covariance: np.ndarray
     information: np.ndarray
-    scale_score: np.ndarray | None = None  # (9,) J^T dr/ds of those rows (mapcal.calibration.fit.range_scale_covariance)
+    scale_score: np.ndarray | None = None  # (9,) J^T dr/ds of those rows (the range scale's consider term)
     chi2: float = 1.0  # the fit's reduced chi-square (the covariance's scale against the noise model's)
 
     @property
@@ -88,8 +88,8 @@ def fit_estimate(obs: Observations, cfg: CalibrationConfig, start=None) -> Estim
 
 def scale_scores(ms: MeasurementSet, x: np.ndarray, c: np.ndarray) -> np.ndarray:
     """(n, 9) each row's J^T dr/ds: how an unknown common scale s of the ranges and axial positions (the speed of
-    sound) pulls the fit (as mapcal.calibration.fit.range_scale_covariance computes it; whitened, noise-model
-    weights). Rows with NaN components count 0 there."""
+    sound) pulls the fit (the range scale's consider term, mapcal.calibration.fit.consider_covariance; whitened,
+    noise-model weights). Rows with NaN components count 0 there."""
     _, jac = residuals(ms, x, c, jacobian=True)
     dr_ds = range_scale_derivative(ms, x, c)
     return np.einsum("nri,nr->ni", np.nan_to_num(jac), np.nan_to_num(dr_ds))
@@ -98,7 +98,7 @@ def scale_scores(ms: MeasurementSet, x: np.ndarray, c: np.ndarray) -> np.ndarray
 def x_log_det_cov(information: np.ndarray, scale_score: np.ndarray, scale_sd: float) -> np.ndarray:
     """(...,) log det of X's (6, 6) covariance for the (..., 9, 9) information and (..., 9) scale scores: the
     inverse Schur complement plus the consider term u u^T of the range scale (u = X's part of -H^-1 b times its
-    SD; fit.range_scale_covariance); +inf where the information is singular."""
+    SD; fit.consider_covariance); +inf where the information is singular."""
     schur = _schur(information)
     sign, logdet = np.linalg.slogdet(schur)
     u = -np.linalg.solve(information, scale_score[..., None])[..., :6, 0] * scale_sd
