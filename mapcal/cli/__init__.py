@@ -1,5 +1,5 @@
 """The ``mapcal`` command line: one module per command (rehearse and run: run.py, calibrate.py, ursim.py,
-segment.py, study.py, view.py, report.py, export.py); this module parses and dispatches. The rig is built by
+segment.py, study.py, budget.py, view.py, report.py, export.py); this module parses and dispatches. The rig is built by
 the composition root, rig.py.
 
 Exit status: 0 success; 2 bad input, a stopped or interrupted run (one ``error: ...`` line on stderr, no
@@ -34,6 +34,7 @@ examples:
   mapcal ursim --daq-dir /tmp/daq                a virtual UR controller (ur_rtde talks to it) with a DAQ folder
   mapcal segment frame.npz --out frame.csv       active-point positions from channel data
   mapcal study --quick                           the paper's simulation study (Figs 7-8, Table 1)
+  mapcal budget --seeds 5                        the error budget: which error source costs what
   mapcal view runs/first                         open the run's rerun recording
   mapcal report runs/first                       calibrate and evaluate a run again, rewrite report.html
   mapcal export runs/first --format plus --out x.xml   the calibration for PLUS (also slicer, json, plus-sequence)
@@ -195,6 +196,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="TOML config with a [study] section (default: configs/sim.toml)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd("study", "study_command"))
+
+    p = sub.add_parser("budget", help="the error budget: X's error and TRE with every error source on, none, each alone, "
+                       "each off (rehearsals over seeds)")
+    p.add_argument("--config", help="TOML config whose [simulation] turns the error sources on (default: configs/sim.toml)")
+    p.add_argument("--sources", metavar="A,B", help="the sources to budget (default: every one the config has on): "
+                   "kinematics, encoder, delay, pitch, elements, convex, centre, thermometer")
+    p.add_argument("--seeds", type=int, default=3, help="rig seeds per cell, the same in every cell (default 3)")
+    p.add_argument("--seed", type=_seed, default=0, help="the first rig seed (default 0)")
+    p.add_argument("--protocol", choices=("grid", "adaptive"), default="grid",
+                   help="each rehearsal's protocol.mode (default grid: the paper's fixed plan, far cheaper than adaptive)")
+    p.add_argument("--steps", type=int, default=3, help="grid: orientations per axis, steps^3 of them (default 3: 27 x "
+                   "protocol.n_points acquisitions, a fifth of the paper's 125-pose grid, to keep the budget affordable)")
+    p.add_argument("--workers", type=int, help="local worker processes (default: one per core)")
+    p.add_argument("--scheduler", metavar="ADDR", help="run the rehearsals on a Dask cluster: tcp://HOST:PORT")
+    p.add_argument("--scheduler-timeout", type=float, default=10.0, help="seconds to wait for the scheduler (default 10)")
+    p.add_argument("--out", help="output folder (default budget-out/); an unfinished budget there resumes")
+    p.add_argument("--overwrite", action="store_true", help="discard a budget with other settings in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd("budget", "budget_command"))
 
     p = sub.add_parser("view", help="open a run's rerun recording (run.rrd and any resumed sessions) in the viewer")
     p.add_argument("run_dir", help="a run directory")

@@ -1,11 +1,13 @@
 """One trial of the study, whichever sweep it belongs to: ``trial(spec)`` dispatches to the geometric studies
-(trials.py) or the acoustic one (acoustic.py), which both build on trials.py's scoring."""
+(trials.py), the acoustic one (acoustic.py), which both build on trials.py's scoring, or the error budget's
+rehearsals (budget.py)."""
 
 from __future__ import annotations
 
 from mapcal.config import StudyConfig
 
 from .acoustic import acoustic_trial
+from .budget import budget_trial
 from .trials import SWEEPS, _fig7, _fig8, _table1
 
 
@@ -15,7 +17,8 @@ def trial(spec: dict) -> dict:
     one row per method (plus the bound), each with the spec's key and cell parameters."""
     _single_threaded_blas()
     cfg = StudyConfig.model_validate(spec["config"])
-    rows = {"fig7": _fig7, "fig8": _fig8, "table1": _table1, "acoustic": acoustic_trial}[spec["study"]](spec, cfg)
+    rows = {"fig7": _fig7, "fig8": _fig8, "table1": _table1, "acoustic": acoustic_trial,
+            "budget": budget_trial}[spec["study"]](spec, cfg)
     common = {k: v for k, v in spec.items() if k not in ("config", "full_config")}
     return {"key": trial_key(spec), "rows": [{**common, **r} for r in rows]}
 

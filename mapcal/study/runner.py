@@ -84,14 +84,14 @@ def _cell(value) -> str:
     return str(value)
 
 
-def format_rows(rows: list[dict]) -> list[dict]:
+def format_rows(rows: list[dict], columns=CSV_COLUMNS) -> list[dict]:
     """Rows as CSV cells (strings), every column present."""
-    return [{c: _cell(r.get(c)) for c in CSV_COLUMNS} for r in rows]
+    return [{c: _cell(r.get(c)) for c in columns} for r in rows]
 
 
-def csv_text(rows_by_key: dict) -> str:
+def csv_text(rows_by_key: dict, columns=CSV_COLUMNS) -> str:
     out = io.StringIO()
-    writer = csv.DictWriter(out, fieldnames=CSV_COLUMNS, lineterminator="\n")
+    writer = csv.DictWriter(out, fieldnames=columns, lineterminator="\n")
     writer.writeheader()
     for key in sorted(rows_by_key):
         writer.writerows(rows_by_key[key])
@@ -121,15 +121,15 @@ def default_executor(workers: int | None = None) -> Executor:
 
 
 def run_study(specs: list[dict], executor: Executor | None = None, *, out_dir=None, workers: int | None = None,
-              progress: bool = True) -> list[dict]:
+              progress: bool = True, columns=CSV_COLUMNS) -> list[dict]:
     """Run every spec through ``executor`` (default: ``default_executor(workers)``, shut down afterwards) and
     return all rows (dicts of CSV strings) sorted by trial key. With ``out_dir``: trials.csv is rewritten
     atomically as trials finish, and trials already in a trials.csv of the same sweep (study.json's
-    fingerprint) are not run again."""
+    fingerprint) are not run again. ``columns``: those of trials.csv (the error budget has its own)."""
     out = Path(out_dir) if out_dir is not None else None
     done: dict[tuple, list[dict]] = {}
     if out is not None:
-        done = _resume(out, specs)
+        done = _resume(out, specs, columns)
     todo = [s for s in specs if spec_key(s) not in done]
     own = executor is None
     executor = executor or default_executor(workers)
@@ -140,15 +140,15 @@ def run_study(specs: list[dict], executor: Executor | None = None, *, out_dir=No
         try:
             for fut in as_completed(futures):
                 result = fut.result()
-                done[tuple(result["key"])] = format_rows(result["rows"])
+                done[tuple(result["key"])] = format_rows(result["rows"], columns)
                 bar.update(1)
                 if out is not None and time.monotonic() - last > FLUSH_S:
-                    atomic_write_text(out / "trials.csv", csv_text(done))
+                    atomic_write_text(out / "trials.csv", csv_text(done, columns))
                     last = time.monotonic()
         finally:
             bar.close()
             if out is not None:
-                atomic_write_text(out / "trials.csv", csv_text(done))  # everything finished so far is kept
+                atomic_write_text(out / "trials.csv", csv_text(done, columns))  # everything finished so far is kept
             for fut in futures:
                 fut.cancel()
     finally:
@@ -157,7 +157,7 @@ def run_study(specs: list[dict], executor: Executor | None = None, *, out_dir=No
     return [row for key in sorted(done) for row in done[key]]
 
 
-def _resume(out: Path, specs: list[dict]) -> dict:
+def _resume(out: Path, specs: list[dict], columns=CSV_COLUMNS) -> dict:
     """Rows of trials already done in ``out`` for this very sweep; writes study.json for a new one."""
     out.mkdir(parents=True, exist_ok=True)
     meta, csv_path = out / "study.json", out / "trials.csv"
@@ -170,7 +170,7 @@ def _resume(out: Path, specs: list[dict]) -> dict:
             for row in read_trials_csv(csv_path):
                 key = spec_key(row)
                 if key in wanted:
-                    done.setdefault(key, []).append({c: row.get(c, "") for c in CSV_COLUMNS})
+                    done.setdefault(key, []).append({c: row.get(c, "") for c in columns})
             return done
         raise InputError(f"{str(out)!r} holds a study with other settings (fingerprint {old.get('fingerprint')}, "
                          f"this one {fp}); give another --out or add --overwrite")

@@ -48,7 +48,7 @@ from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm, ran
 from mapcal.config import CalibrationConfig, NoiseModel, StudyConfig
 from mapcal.errors import Unobservable
 
-SWEEPS = ("fig7", "fig8", "table1", "acoustic")  # sweep_id = index
+SWEEPS = ("fig7", "fig8", "table1", "acoustic", "budget")  # sweep_id = index (budget: mapcal.study.budget)
 FIG7_METHODS = ("bxp", "ml")
 FIG8_METHODS = ("paper", "paper-code", "tsai", "base-aligned")  # then ml (and ml-misspecified), below
 TABLE1_METHODS = ("paper", "paper-code", "tsai", "base-aligned", "ml")

@@ -1,0 +1,222 @@
+"""The error budget (``mapcal budget``): X's error and the TRE at the image centre of whole simulated rehearsals with
+every error source of ``[simulation]`` on, none on (the floor: robot repeatability and segmentation noise, always
+there), each source alone and each source off. Every cell runs the same rig seeds (common random numbers: a source
+turned off still draws its numbers, as zeros), so that the differences between cells are the sources, not the draws.
+The trials run through the study's runner (``run_study``: local processes or Dask, resumable)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from mapcal.config import config_from_dict
+from mapcal.errors import InputError
+
+#: each source: the [simulation] keys it sets, with the value that turns it off
+SOURCES = {
+    "kinematics": {"dh_error_m": 0.0, "dh_error_rad": 0.0},
+    "encoder": {"encoder_counts_per_turn": None},
+    "delay": {"system_delay_s": 0.0},
+    "pitch": {"pitch_error": 0.0},
+    "elements": {"element_position_error_mm": 0.0},
+    "convex": {"convex_placement_error_mm": 0.0, "convex_placement_error_deg": 0.0},
+    "centre": {"element_centre_offset_mm": 0.0},
+    "thermometer": {"water_temperature_error_c": 0.0},
+}
+BUDGET_METRICS = ("rotation_error_deg", "translation_error_mm", "tre_centre_mm")
+BUDGET_COLUMNS = ("study", "cell_id", "repeat", "seed", "on", "method", "ok", *BUDGET_METRICS, "error")
+
+
+def active_sources(config) -> list[str]:
+    """The SOURCES the config has on (any of its keys away from its off value), in SOURCES order."""
+    sim = config.simulation
+    return [name for name, keys in SOURCES.items() if any(getattr(sim, k) != off for k, off in keys.items())]
+
+
+def choose_sources(config, names: str | None) -> list[str]:
+    """``--sources a,b``: those (each must be a SOURCES name the config has on); None: every source it has on."""
+    on = active_sources(config)
+    if names is None:
+        if not on:
+            raise InputError("the config turns no error source on ([simulation] keys of docs/simulation.md "
+                             "'Error sources'); give a config with some on")
+        return on
+    chosen = [n.strip() for n in names.split(",") if n.strip()]
+    for n in chosen:
+        if n not in SOURCES:
+            raise InputError(f"--sources: unknown source {n!r}; choose from {', '.join(SOURCES)}")
+        if n not in on:
+            raise InputError(f"--sources: {n!r} is off in the config ({', '.join(SOURCES[n])}); turn it on there")
+    if not chosen or len(set(chosen)) != len(chosen):
+        raise InputError(f"--sources must name distinct sources, got {names!r}")
+    return chosen
+
+
+def cells(sources: list[str]) -> list[tuple[str, tuple[str, ...]]]:
+    """(label, sources on) of every cell: all, none, each alone, each off."""
+    return [("all", tuple(sources)), ("none", ()), *((f"{s} alone", (s,)) for s in sources),
+            *((f"{s} off", tuple(t for t in sources if t != s)) for s in sources)]
+
+
+def budget_config(config, protocol: str = "grid", steps: int | None = None):
+    """The config every cell starts from: ``protocol.mode`` (and ``steps``) as asked, no recording, no sequence file."""
+    proto = {"mode": protocol, **({"steps": steps} if steps is not None and protocol == "grid" else {})}
+    return config.model_copy(update={
+        "protocol": config.protocol.model_copy(update=proto),
+        "recording": config.recording.model_copy(update={"enabled": False}),
+        "sequence": config.sequence.model_copy(update={"enabled": False})})
+
+
+def build_budget_specs(config, sources: list[str], seeds: int, seed: int = 0) -> list[dict]:
+    """One spec per distinct set of sources on (with two sources "a off" is "b alone": run once) and seed: the rig
+    seed ``seed + repeat`` is the same in every cell."""
+    if seeds < 1:
+        raise InputError(f"--seeds must be at least 1 (got {seeds})")
+    full = config.model_dump(mode="json")
+    distinct = dict.fromkeys(on for _, on in cells(sources))
+    return [{"study": "budget", "cell_id": i, "repeat": r, "seed": seed + r, "on": ",".join(on),
+             "sources": ",".join(sources), "config": config.study.model_dump(mode="json"), "full_config": full}
+            for i, on in enumerate(distinct) for r in range(seeds)]
+
+
+def cell_config(full: dict, sources: list[str], on: list[str]):
+    """The config of a cell: each of ``sources`` not ``on`` turned off in [simulation]."""
+    config = config_from_dict(full, "budget config")
+    off = {k: v for s in sources if s not in on for k, v in SOURCES[s].items()}
+    return config.model_copy(update={"simulation": config.simulation.model_copy(update=off)})
+
+
+def budget_trial(spec: dict, _cfg=None) -> list[dict]:
+    """A whole rehearsal with the cell's config and seed (the rig of ``mapcal rehearse``: midplane search,
+    protocol, segmentation) in a temporary run directory, calibrated with the default method on every pose; X's
+    error and the TRE at the image centre against the rig's truth (no held-out split, no report: those are the
+    rehearsal's, not the budget's)."""
+    from mapcal.calibration.estimators import calibrate
+    from mapcal.calibration.geometry import transform_error
+    from mapcal.calibration.metrics import target_registration_error
+    from mapcal.cli.rig import make_rig
+    from mapcal.protocol.dataset import RunDirectory
+    from mapcal.protocol.evaluation import run_observations
+    from mapcal.protocol.hardware import RigStopped
+    from mapcal.protocol.loop import execute
+
+    on = [s for s in spec["on"].split(",") if s]
+    config = cell_config(spec["full_config"], spec["sources"].split(","), on)
+    seed = int(spec["seed"])
+    with tempfile.TemporaryDirectory(prefix="mapcal-budget-") as tmp:
+        try:
+            rig = make_rig(config, seed)
+            try:
+                run = RunDirectory.create(Path(tmp) / "run", config_toml="", config_json=config.model_dump(mode="json"),
+                                          plan_json={}, backend="sim+sim", seed=seed, truth=rig.truth)
+                with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+                    execute(config, run, rig, progress=False)
+                result = calibrate(run_observations(run), config.calibration)
+            finally:
+                getattr(rig.arm, "close", lambda: None)()
+        except (InputError, RigStopped) as exc:
+            return [{"method": config.calibration.method, "ok": False, "error": str(exc)}]
+    truth = np.asarray(rig.truth["image_to_tcp"])
+    rot, t = transform_error(result.image_to_tcp, truth)
+    return [{"method": result.method, "ok": True, "rotation_error_deg": rot, "translation_error_mm": t,
+             "tre_centre_mm": target_registration_error(result.image_to_tcp, truth)["centre"]}]
+
+
+# ------------------------------------------------------------------------------------------------ the table
+def budget_table(rows: list[dict], sources: list[str]) -> dict:
+    """The budget from trial rows (CSV strings or numbers; one per set of sources ``on`` and seed): per cell the RMS over seeds of
+    each metric, its mean square, and the TRE's share of the all-sources excess over the floor (alone: what the
+    source adds to the floor; off: what turning it off saves); and the additivity check per metric."""
+    table = []
+    for label, on in cells(sources):
+        cell_rows = [r for r in rows if r["on"] == ",".join(on)]
+        mine = [r for r in cell_rows if str(r.get("ok")) in ("True", "1", "true")]
+        ms = {m: float(np.mean([float(r[m]) ** 2 for r in mine])) if mine else float("nan") for m in BUDGET_METRICS}
+        table.append({"cell": label, "on": list(on), "n": len(mine), "n_failed": len(cell_rows) - len(mine),
+                      **{f"rms_{m}": float(np.sqrt(v)) for m, v in ms.items()}, **{f"ms_{m}": v for m, v in ms.items()}})
+    by = {t["cell"]: t for t in table}
+    additivity = {}
+    for m in BUDGET_METRICS:
+        floor, total = by["none"][f"ms_{m}"], by["all"][f"ms_{m}"] - by["none"][f"ms_{m}"]
+        parts = sum(by[f"{s} alone"][f"ms_{m}"] - floor for s in sources)
+        additivity[m] = {"sum_alone_minus_floor": parts, "all_minus_floor": total,
+                         "ratio": parts / total if total > 0 else float("nan")}
+    total = additivity["tre_centre_mm"]["all_minus_floor"]
+    for t in table:
+        ms = t["ms_tre_centre_mm"]
+        if t["cell"].endswith(" alone"):
+            t["share"] = (ms - by["none"]["ms_tre_centre_mm"]) / total if total > 0 else float("nan")
+        elif t["cell"].endswith(" off"):
+            t["share"] = (by["all"]["ms_tre_centre_mm"] - ms) / total if total > 0 else float("nan")
+        else:
+            t["share"] = 1.0 if t["cell"] == "all" else 0.0
+    return {"sources": sources, "rows": table, "additivity": additivity}
+
+
+def table_text(budget: dict) -> str:
+    """The budget as a Markdown table, then the additivity check."""
+    lines = ["| cell | seeds | rotation RMS (deg) | translation RMS (mm) | TRE centre RMS (mm) | share of TRE^2 excess |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for t in budget["rows"]:
+        fail = f" ({t['n_failed']} failed)" if t["n_failed"] else ""
+        lines.append(f"| {t['cell']} | {t['n']}{fail} | {t['rms_rotation_error_deg']:.4f} | {t['rms_translation_error_mm']:.4f} "
+                     f"| {t['rms_tre_centre_mm']:.4f} | {100 * t['share']:.0f}% |")
+    lines.append("")
+    for m, a in budget["additivity"].items():
+        lines.append(f"additivity ({m}, mean squares): sum over sources alone of (alone - none) = "
+                     f"{a['sum_alone_minus_floor']:.4g}, all - none = {a['all_minus_floor']:.4g}, ratio {a['ratio']:.3f}")
+    return "\n".join(lines) + "\n"
+
+
+def budget_figure(path, budget: dict) -> None:
+    """Bar chart (PNG): the RMS of each metric per cell (black: all and none, red: alone, blue: off)."""
+    from .report import _plt, _save
+
+    plt = _plt()
+    rows = budget["rows"]
+    labels = [t["cell"] for t in rows]
+    colours = ["k" if t["cell"] in ("all", "none") else ("tab:red" if t["cell"].endswith("alone") else "tab:blue")
+               for t in rows]
+    titles = ("X rotation error RMS (deg)", "X translation error RMS (mm)", "TRE at the image centre RMS (mm)")
+    fig, axes = plt.subplots(1, 3, figsize=(14, 0.35 * len(rows) + 1.8), sharey=True, constrained_layout=True)
+    for ax, m, title in zip(axes, BUDGET_METRICS, titles):
+        ax.barh(range(len(rows)), [t[f"rms_{m}"] for t in rows], color=colours)
+        ax.set(title=title)
+        ax.grid(axis="x", alpha=0.3)
+    axes[0].set_yticks(range(len(rows)), labels)
+    axes[0].invert_yaxis()
+    ratio = budget["additivity"]["tre_centre_mm"]["ratio"]
+    fig.suptitle(f"error budget: red = the source alone (with the floor), blue = all but the source; "
+                 f"additivity ratio (TRE^2) {ratio:.2f}")
+    _save(fig, Path(path))
+
+
+def write_budget(out, rows: list[dict], sources: list[str], meta: dict) -> dict:
+    """budget.json (table, additivity, run metadata), budget.csv (the table), budget.md, budget.png and report.html
+    in ``out``, each written atomically; returns the budget."""
+    import csv
+
+    from mapcal.fileio import atomic_write_json, atomic_write_text
+
+    out = Path(out)
+    budget = {"format": "mapcal.budget/1", **budget_table(rows, sources), "meta": meta}
+    atomic_write_json(out / "budget.json", budget)
+    buf = io.StringIO()
+    fields = ("cell", "on", "n", "n_failed", *(f"rms_{m}" for m in BUDGET_METRICS), "share")
+    writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n", extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows({**t, "on": " ".join(t["on"])} for t in budget["rows"])
+    atomic_write_text(out / "budget.csv", buf.getvalue())
+    text = table_text(budget)
+    atomic_write_text(out / "budget.md", text)
+    budget_figure(out / "budget.png", budget)
+    import html
+
+    atomic_write_text(out / "report.html", "<!doctype html><meta charset='utf-8'><title>mapcal error budget</title>"
+                      f"<h1>Error budget</h1><p>{html.escape(meta.get('command', ''))}: {html.escape(meta.get('what', ''))}</p>"
+                      f"<img src='budget.png' style='max-width:100%'><pre>{html.escape(text)}</pre>\n")
+    return budget
