@@ -173,7 +173,8 @@ def table_text(budget: dict) -> str:
 
 
 def budget_figure(path, budget: dict) -> None:
-    """Bar chart (PNG): the RMS of each metric per cell (black: all and none, red: alone, blue: off)."""
+    """Bar chart (PNG): the RMS of each metric per cell (black: all and none, red: alone, blue: off; dashed: the
+    floor)."""
     from .report import _plt, _save
 
     plt = _plt()
@@ -185,6 +186,7 @@ def budget_figure(path, budget: dict) -> None:
     fig, axes = plt.subplots(1, 3, figsize=(14, 0.35 * len(rows) + 1.8), sharey=True, constrained_layout=True)
     for ax, m, title in zip(axes, BUDGET_METRICS, titles):
         ax.barh(range(len(rows)), [t[f"rms_{m}"] for t in rows], color=colours)
+        ax.axvline(rows[1][f"rms_{m}"], color="grey", ls="--", lw=1)  # the floor (none)
         ax.set(title=title)
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(range(len(rows)), labels)
