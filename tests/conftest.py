@@ -23,7 +23,7 @@ ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.e
 
 
 #: the slowest test files, slowest first (each file's summed test time, fresh clone on 2 workers, 2026-12-22). The
-#: suite runs on 2 pytest-xdist workers taking whole files in collection order (scripts/test.sh: ``--dist
+#: suite runs on pytest-xdist workers taking whole files in collection order (scripts/test.sh: ``--dist
 #: loadfile --no-loadscope-reorder``); started first, no long file is left running alone at the end.
 SLOWEST_FIRST = (
     "test_rehearsal_artefacts.py", "test_protocol.py", "test_recording.py", "test_faults.py", "test_wheel.py",
