@@ -10,7 +10,6 @@ python3 -m ruff check mapcal envs tests scripts
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 # the segmenter's numba kernels compiled once into their cache, not by every process the suite starts
 python3 scripts/warm_kernels.py
-# three workers on the 2-core machines (a third of the suite waits on real-time controller runs and subprocesses:
-# two workers kept the cores 85 % busy), each taking whole test files (--dist loadfile): a file's loopback
+# two workers (the machines have 2 cores), each taking whole test files (--dist loadfile): a file's loopback
 # addresses and module fixtures stay in one process; the slowest files first (tests/conftest.py SLOWEST_FIRST)
-exec python3 -m pytest -n 3 --dist loadfile --no-loadscope-reorder "$@"
+exec python3 -m pytest -n 2 --dist loadfile --no-loadscope-reorder "$@"
