@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 
 from mapcal.errors import InputError
@@ -24,7 +23,6 @@ def budget_command(args) -> int:
     from mapcal.cli.run import DEFAULT_SIM_CONFIG
     from mapcal.config import load_config
     from mapcal.study.budget import BUDGET_COLUMNS, budget_config, build_budget_specs, choose_sources, table_text, write_budget
-    from mapcal.study.runner import run_study
 
     _check(args)
     path = args.config or (DEFAULT_SIM_CONFIG if DEFAULT_SIM_CONFIG.is_file() else None)
@@ -38,23 +36,9 @@ def budget_command(args) -> int:
     if args.overwrite:
         for name in ("study.json", "trials.csv"):
             (out / name).unlink(missing_ok=True)
-    client = None
-    if args.scheduler:
-        from mapcal.cli.study import dask_executor
+    from mapcal.cli.study import run_timed
 
-        executor, client = dask_executor(args.scheduler, args.scheduler_timeout)
-        where = f"Dask scheduler {args.scheduler}"
-    else:
-        executor, where = None, f"{args.workers or os.cpu_count()} local worker process(es)"
-    load0 = os.getloadavg()[0]
-    t0 = time.perf_counter()
-    try:
-        rows = run_study(specs, executor, out_dir=out, workers=args.workers, progress=not args.quiet, columns=BUDGET_COLUMNS)
-    finally:
-        if client is not None:
-            executor.shutdown(wait=False)
-            client.close()
-    wall = time.perf_counter() - t0
+    rows, where, load0, wall = run_timed(args, specs, out, columns=BUDGET_COLUMNS)
     proto = config.protocol
     what = (f"{len(specs)} rehearsals: {len(specs) // args.seeds} cells x {args.seeds} seeds ({args.seed}..{args.seed + args.seeds - 1}), "
             f"protocol {proto.mode}" + (f" {proto.steps}^3 orientations x {proto.n_points} points" if proto.mode == "grid" else ""))

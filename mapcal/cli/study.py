@@ -33,6 +33,27 @@ def dask_executor(address: str, timeout_s: float):
     return client.get_executor(), client
 
 
+def run_timed(args, specs: list[dict], out: Path, columns=None) -> tuple[list[dict], str, float, float]:
+    """Run ``specs`` through the study's runner on ``args.scheduler`` (Dask) or ``args.workers`` local processes,
+    resumable in ``out``; (rows, where they ran, the load average at the start, wall time s)."""
+    client = None
+    if args.scheduler:
+        executor, client = dask_executor(args.scheduler, args.scheduler_timeout)
+        where = f"Dask scheduler {args.scheduler}"
+    else:
+        executor, where = None, f"{args.workers or os.cpu_count()} local worker process(es)"
+    load0 = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    try:
+        options = {} if columns is None else {"columns": columns}
+        rows = run_study(specs, executor, out_dir=out, workers=args.workers, progress=not args.quiet, **options)
+    finally:
+        if client is not None:
+            executor.shutdown(wait=False)
+            client.close()
+    return rows, where, load0, time.perf_counter() - t0
+
+
 def _check(args) -> None:
     if args.repeats is not None and args.repeats < 1:
         raise InputError(f"--repeats must be at least 1 (got {args.repeats})")
@@ -71,21 +92,7 @@ def study_command(args) -> int:
     if args.overwrite:
         for name in ("study.json", "trials.csv", "run.json"):
             (out / name).unlink(missing_ok=True)
-    client = None
-    if args.scheduler:
-        executor, client = dask_executor(args.scheduler, args.scheduler_timeout)
-        where = f"Dask scheduler {args.scheduler}"
-    else:
-        executor, where = None, f"{args.workers or os.cpu_count()} local worker process(es)"
-    load0 = os.getloadavg()[0]
-    t0 = time.perf_counter()
-    try:
-        rows = run_study(specs, executor, out_dir=out, workers=args.workers, progress=not args.quiet)
-    finally:
-        if client is not None:
-            executor.shutdown(wait=False)
-            client.close()
-    wall = time.perf_counter() - t0
+    rows, where, load0, wall = run_timed(args, specs, out)
     previous = _read_json(out / "run.json")
     repeats = sorted({s["repeat"] for s in specs})
     meta = {"command": _command_line(args),
