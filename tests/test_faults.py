@@ -26,7 +26,8 @@ pytestmark = pytest.mark.slow  # end-to-end: real processes, servers and runs
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-EXIT_WITHIN_S = 5.0
+EXIT_WITHIN_S = 10.0  # 'within seconds' (docs/ursim.md): a hang would reach the 30 s timeout; 5 s was too
+# tight on a loaded CI machine (5.3 s measured there for a frozen controller: 2 s of silence, then the shutdown)
 
 
 def config(tmp_path, host, recording=False, n_points=5) -> Path:
@@ -125,7 +126,7 @@ def assert_stopped_with_hint(code, stderr, run_dir):
 def test_controller_killed_during_run_always_exits_2_then_resumes(tmp_path):
     """20 kills of `mapcal ursim` under `mapcal run` (10 SIGKILL, 10 SIGINT, seeded random order and moments: in
     the midplane search, during ur_rtde's connect and script upload, mid-move, between moves): every time exit
-    status 2 within 5 s with one `error:` line ending in the resume hint and status `stopped`; a final resume
+    status 2 within seconds with one `error:` line ending in the resume hint and status `stopped`; a final resume
     completes the run with every planned acquisition exactly once."""
     host = "127.0.0.4"
     n_acq = 56  # 20 sessions record ~40 (the pipeline captures up to 2 ahead of disk): the plan must outlast them
@@ -217,7 +218,7 @@ def test_sigterm_stops_the_physical_arm_and_leaves_a_resumable_run(tmp_path):
 
 def test_a_frozen_controller_is_a_lost_connection(tmp_path):
     """A controller that keeps its connections open but goes silent (SIGSTOP: no more state packages, no answers)
-    in the middle of a move: ur_rtde would wait on it; `mapcal run` ends within 5 s with the resume hint."""
+    in the middle of a move: ur_rtde would wait on it; `mapcal run` ends within seconds with the resume hint."""
     host = "127.0.0.5"
     cfg = config(tmp_path, host)
     run_dir = tmp_path / "run"

@@ -159,18 +159,23 @@ def test_servo_j_stream_and_speed_j(vc, client):
     dropped = vc.controller.stats.dropped_s  # wall time the physics thread could not keep up with (a busy machine)
     t_start = time.monotonic()
     client.call("c", "speedJ", qd, 1.0, 0.008)
+    t_started = time.monotonic()  # the controller got speedJ between t_start and t_started
     time.sleep(1.0)
     q_mid = np.array(client.call("r", "getActualQ"))
     assert abs(client.call("r", "getActualQd")[5] - 0.3) < 0.01  # cruising at the commanded speed
-    t_stop = time.monotonic() - (vc.controller.stats.dropped_s - dropped)
+    t_stop = time.monotonic()
     client.call("c", "speedStop", 5.0)
+    t_stopped = time.monotonic()  # ... and speedStop between t_stop and t_stopped
     time.sleep(0.5)
     q_stop = np.array(client.call("r", "getActualQ"))
     moved = q_stop - q_end
     # 0.3 rad/s from speedJ to speedStop, less the ramp-up (0.3 s at 1 rad/s²: 0.045 rad), plus the stop
-    # (0.06 s at 5 rad/s²: 0.009 rad); 0.02 rad for the calls' latency
-    expected = 0.3 * (t_stop - t_start) - 0.045 + 0.009
-    assert abs(moved[5] - expected) < 0.02 and np.abs(moved[:5]).max() < 1e-3, (moved, expected)
+    # (0.06 s at 5 rad/s²: 0.009 rad); the cruise lasted between the calls' bracketing times (a loaded machine
+    # delays a call by tens of ms), less the wall time the physics thread dropped; 5 mrad for the cycles
+    lag = vc.controller.stats.dropped_s - dropped
+    cruise = np.array([t_stop - t_started, t_stopped - t_start]) - lag
+    lo, hi = 0.3 * cruise - 0.045 + 0.009
+    assert lo - 0.005 < moved[5] < hi + 0.005 and np.abs(moved[:5]).max() < 1e-3, (moved, lo, hi)
     assert np.abs(client.call("r", "getActualQd")).max() < 1e-3 and q_stop[5] > q_mid[5]
 
 

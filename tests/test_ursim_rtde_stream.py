@@ -155,7 +155,9 @@ def test_a_second_rtde_client_records_one_cycle_per_packet_on_the_controller_clo
         finally:
             rec.close()
         overruns = c.stats.overruns
-    assert now - 0.1 < stamp_ur <= now  # ur_rtde's stream is on the same clock
+    # ur_rtde's stream is on the same clock (the controller's, seconds since it started: a few here, against
+    # ~1e4 s since boot or ~1.8e9 s since the epoch); its last state may be a few cycles old on a loaded machine
+    assert now - 1.0 < stamp_ur <= now
     fast, slow = stamps(rec.packets, 1), stamps(rec.packets, 2)
     figures = {"125 Hz": stream_figures(fast), "50 Hz": stream_figures(slow)}
     print(f"\nrecorder ({'hog' if cpu_hog else 'quiet'}): {figures}; physics overruns {overruns}")
