@@ -6,6 +6,8 @@ headless (``MUJOCO_GL=egl`` unless set). Import the helpers with ``from conftest
 
 from __future__ import annotations
 
+import fcntl
+import json
 import os
 import subprocess
 import sys
@@ -44,6 +46,33 @@ def run_cli(*args, cwd=ROOT, env=None, timeout=600) -> tuple[int, str, str]:
     proc = subprocess.run([sys.executable, "-m", "mapcal.cli", *map(str, args)], capture_output=True, text=True,
                           cwd=cwd, env=env or ENV, timeout=timeout)
     return proc.returncode, proc.stdout, proc.stderr
+
+
+def shared_run(tmp_path_factory, name: str, *args, timeout=1200) -> tuple[Path, int, str, str]:
+    """``mapcal ARGS --out DIR`` run once per test session, by whichever pytest-xdist worker asks first (the others
+    wait on a lock for it), for tests that only read DIR: (DIR, exit status, stdout, stderr)."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # this session's, shared by its workers (without xdist: the session's own)
+    out, done = base / f"shared-{name}", base / f"shared-{name}.json"
+    with open(base / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.is_file():
+            done.write_text(json.dumps(run_cli(*args, "--out", out, timeout=timeout)))
+    code, stdout, stderr = json.loads(done.read_text())
+    return out, code, stdout, stderr
+
+
+@pytest.fixture(scope="session")
+def grid_rehearsal(tmp_path_factory) -> tuple[Path, str]:
+    """The default rehearsal (configs/sim.toml, its rerun recording on) with the paper's 125-pose grid
+    (protocol.mode = "grid"), run once per session (tests/test_protocol.py and test_recording.py read it):
+    (run directory, stdout)."""
+    cfg = tmp_path_factory.getbasetemp() / "grid.toml"
+    cfg.write_text((ROOT / "configs" / "sim.toml").read_text().replace('mode = "adaptive"', 'mode = "grid"'))
+    out, code, stdout, stderr = shared_run(tmp_path_factory, "grid", "rehearse", "--config", cfg, "--quiet")
+    assert code == 0, stderr
+    return out, stdout
 
 
 @pytest.fixture

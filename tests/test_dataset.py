@@ -268,6 +268,21 @@ def test_a_half_copied_acquisition_file_is_an_error_naming_it(tmp_path):
     one_line_input_error(lambda: RunDirectory.open(rd.path), "000003.npz")
 
 
+def test_a_file_damaged_after_it_was_read_is_still_an_error(tmp_path):
+    """Reading without the channel data keeps what it read (a report reads the table several times); a file that
+    changes afterwards is read again, so damage is never hidden by what was read before."""
+    rd = new_run(tmp_path / "r")
+    for i in range(3):
+        rd.record(make_acquisition(i))
+    first = rd.acquisitions(rf=False)
+    assert [a.index for a in first] == [0, 1, 2] and rd.acquisitions(rf=False)[1] is first[1]
+    file = rd.path / "acquisitions" / "000001.npz"
+    data = file.read_bytes()
+    file.write_bytes(data[: len(data) // 2])
+    one_line_input_error(lambda: rd.acquisitions(rf=False), "000001.npz")
+    one_line_input_error(lambda: rd.observations(), "000001.npz")
+
+
 def test_damaged_channel_data_is_an_error_naming_the_file(tmp_path):
     rd = new_run(tmp_path / "r")
     rd.record(make_acquisition(0, rf_shape=(32, 512)))

@@ -26,20 +26,10 @@ steps = 3
 """
 
 
-@pytest.fixture(scope="module")
-def rehearsal(tmp_path_factory):
-    """The default rehearsal with the paper's grid (protocol.mode = "grid"; the adaptive one: test_adaptive.py)."""
-    base = tmp_path_factory.mktemp("rehearse")
-    out, cfg = base / "run", base / "grid.toml"
-    cfg.write_text((ROOT / "configs" / "sim.toml").read_text().replace('mode = "adaptive"', 'mode = "grid"'))
-    code, stdout, stderr = mapcal("rehearse", "--config", str(cfg), "--out", str(out), "--quiet")
-    assert code == 0, stderr
-    return out, stdout
-
-
 @pytest.mark.slow
-def test_rehearsal_runs_the_whole_protocol(rehearsal):
-    out, stdout = rehearsal
+def test_rehearsal_runs_the_whole_protocol(grid_rehearsal):
+    """The default rehearsal with the paper's grid (the adaptive one: test_adaptive.py)."""
+    out, stdout = grid_rehearsal
     run = RunDirectory.open(out)
     acqs = run.acquisitions()
     assert len(acqs) == 625 and [a.index for a in acqs] == list(range(625))
@@ -56,9 +46,9 @@ def test_rehearsal_runs_the_whole_protocol(rehearsal):
 
 
 @pytest.mark.slow
-def test_rehearsal_error_against_truth(rehearsal):
+def test_rehearsal_error_against_truth(grid_rehearsal):
     """Default (realistic) conditions: the X error against truth is below 0.3 mm and 0.2 deg."""
-    out, _ = rehearsal
+    out, _ = grid_rehearsal
     ev = json.loads((out / "evaluation.json").read_text())
     ml = ev["methods"]["ml"]
     assert ml["translation_error_mm"] < 0.3 and ml["rotation_error_deg"] < 0.2, ml

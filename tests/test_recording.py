@@ -175,24 +175,6 @@ def test_motion_frames_are_the_mujoco_kinematics(dh_error):
 
 
 @pytest.mark.slow
-def test_full_rehearsal_recording_is_complete_and_under_200_mb(tmp_path):
-    out, cfg = tmp_path / "full", tmp_path / "grid.toml"
-    cfg.write_text((ROOT / "configs" / "sim.toml").read_text().replace('mode = "adaptive"', 'mode = "grid"'))
-    code, stdout, stderr = mapcal("rehearse", "--config", str(cfg), "--out", str(out), "--quiet")
-    assert code == 0, stderr
-    size = (out / "run.rrd").stat().st_size
-    assert size < 200e6, size
-    rows, _ = read_rrd(out / "run.rrd")
-    assert rows["channels/linear/image"][ACQUISITION] == 625 and rows["channels/convex/image"][ACQUISITION] == 625
-    assert rows["channels/linear/image"][MIDPLANE] == n_midplane_samples(out)
-    assert rows["world/rig/wrist_3_link"][ACQUISITION] == 625
-    assert rows["world/phantom"][ACQUISITION] == 125
-    assert "recording" in stdout and (out / "report.html").is_file()
-    timing = json.loads((out / "timing.json").read_text())
-    assert 0 < timing["logging"] < timing["total"]
-
-
-@pytest.mark.slow
 def test_resume_writes_a_new_segment_and_keeps_the_first(tmp_path):
     cfg = tmp_path / "small.toml"
     cfg.write_text(SMALL)
@@ -449,3 +431,20 @@ def test_no_recording_writes_no_rrd(tmp_path):
     assert not segment_files(out) and not (out / "recording.json").exists() and (out / "report.html").is_file()
     code, _, stderr = mapcal("view", str(out))
     assert code == 2 and "has no rerun recording" in _one_error_line(stderr)
+
+
+@pytest.mark.slow
+def test_full_rehearsal_recording_is_complete_and_under_200_mb(grid_rehearsal):
+    """The default rehearsal's recording with the paper's grid (the run tests/test_protocol.py checks: last in this
+    file, so that the worker running test_protocol.py has usually made it by now)."""
+    out, stdout = grid_rehearsal
+    size = (out / "run.rrd").stat().st_size
+    assert size < 200e6, size
+    rows, _ = read_rrd(out / "run.rrd")
+    assert rows["channels/linear/image"][ACQUISITION] == 625 and rows["channels/convex/image"][ACQUISITION] == 625
+    assert rows["channels/linear/image"][MIDPLANE] == n_midplane_samples(out)
+    assert rows["world/rig/wrist_3_link"][ACQUISITION] == 625
+    assert rows["world/phantom"][ACQUISITION] == 125
+    assert "recording" in stdout and (out / "report.html").is_file()
+    timing = json.loads((out / "timing.json").read_text())
+    assert 0 < timing["logging"] < timing["total"]

@@ -2,8 +2,8 @@
 ringing, reverberation, post/floor/wall echoes, the holder rim's shadow, feed-through, channel spreads) meets its
 X goal on 5 seeds: X against truth within 0.3 mm and 0.2 deg, as the rehearsal's evaluation reports it (issue 16);
 at least 95 % of its acquisitions find the element, and the ML's error over the seeds stays within 1.3x the SD it
-reports (issue 17). With the mount 10 mm and 10 deg off its CAD pose the adaptive run meets the same X goal; the
-grid run's usable fraction there is printed beside it.
+reports (issue 17). With the mount 10 mm and 10 deg off its CAD pose the adaptive run meets the same X goal (the
+grid run beside it: scripts/bench_protocol.py).
 
 Where the element is tilted away, the holder's rim shadows the direct wave and the post echo is the stronger
 arrival; an acquisition whose localisation is then an echo (> 1 mm off the truth, checked here against
@@ -93,30 +93,20 @@ def test_default_rehearsal_with_artefacts_meets_the_x_goal_on_5_seeds(tmp_path):
 
 def test_adaptive_run_meets_the_x_goal_with_the_mount_10_mm_and_10_deg_off(tmp_path):
     """The CAD pose 10 mm and 10 deg off (a poor 3-D-printed holder; the warm-up turns 5 deg, as docs/protocol.md
-    says such a holder needs): the adaptive run completes and meets the X goal; the grid run on the same rig seed is
-    reported beside it (usable fraction, X error or why it failed)."""
+    says such a holder needs): the adaptive run completes and meets the X goal. (The grid run on such a rig, its
+    usable fraction and X error, is measured beside it by scripts/bench_protocol.py, not here.)"""
     text = (ROOT / "configs" / "sim.toml").read_text()
     text = text.replace("mount_error_mm = [2.0, 5.0]", "mount_error_mm = [10.0, 10.0]")
     text = text.replace("mount_error_deg = [2.0, 5.0]", "mount_error_deg = [10.0, 10.0]")
     text = text.replace("warmup_step_deg = 4.0 ", "warmup_step_deg = 5.0 ")  # such a holder needs 5 (docs/protocol.md)
     assert text.count("[10.0, 10.0]") == 2 and "warmup_step_deg = 5.0" in text
-    adaptive, grid = tmp_path / "adaptive.toml", tmp_path / "grid.toml"
+    adaptive = tmp_path / "adaptive.toml"
     adaptive.write_text(text)
-    grid.write_text(text.replace('mode = "adaptive"', 'mode = "grid"', 1))
-    assert 'mode = "grid"' in grid.read_text()
-    runs = _rehearse_all(tmp_path, [("adaptive", 0, adaptive), ("grid", 0, grid)])
-    code, out, err = runs["adaptive"]
+    code, out, err = _rehearse_all(tmp_path, [("adaptive", 0, adaptive)])["adaptive"]
     assert code == 0, err.strip().splitlines()[-1] if err.strip() else out
     ml = json.loads((tmp_path / "adaptive" / "evaluation.json").read_text())["methods"]["ml"]
-    g_code, _, g_err = runs["grid"]
-    if g_code == 0:
-        g_ml = json.loads((tmp_path / "grid" / "evaluation.json").read_text())["methods"]["ml"]
-        grid_text = (f"grid: found {_found_fraction(tmp_path / 'grid'):.1%}, X error "
-                     f"{g_ml.get('rotation_error_deg', float('nan')):.3f} deg, {g_ml.get('translation_error_mm', float('nan')):.3f} mm")
-    else:
-        grid_text = f"grid: failed ({g_err.strip().splitlines()[-1] if g_err.strip() else 'no message'})"
     print(f"\nmount 10 mm / 10 deg, seed 0: adaptive found {_found_fraction(tmp_path / 'adaptive'):.1%}, X error "
-          f"{ml['rotation_error_deg']:.3f} deg, {ml['translation_error_mm']:.3f} mm; {grid_text}")
+          f"{ml['rotation_error_deg']:.3f} deg, {ml['translation_error_mm']:.3f} mm")
     assert ml["rotation_error_deg"] < 0.2 and ml["translation_error_mm"] < 0.3, ml
 
 

@@ -91,7 +91,7 @@ def summary_markdown(summary: dict, result) -> str:
 
 
 # ------------------------------------------------------------------------------------------------ figures
-def _png(fig) -> bytes:
+def _png(fig) -> bytes:  # the figures have fixed margins: constrained layout was half of their time
     import matplotlib.pyplot as plt
 
     buf = io.BytesIO()
@@ -118,7 +118,8 @@ def pose_figure(obs) -> bytes:
     pos = (pose[:, :3] - pose[:, :3].mean(axis=0)) * 1e3
     rot = Rotation.from_rotvec(pose[:, 3:])
     rel = np.degrees((rot.mean().inv() * rot).as_rotvec())
-    fig = plt.figure(figsize=(11, 4.8), constrained_layout=True)
+    fig = plt.figure(figsize=(11, 4.8))
+    fig.subplots_adjust(left=0.0, right=0.97, bottom=0.04, top=0.92, wspace=0.08)
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     z = rot.apply([0.0, 0.0, 1.0]) * 4.0
     ax.scatter(*pos.T, c=groups, cmap="viridis", s=6)
@@ -134,7 +135,7 @@ def midplane_figure(midplane: dict, extra_lateral_mm=()) -> bytes:
     """PNG of every midplane search: received amplitude against elevational offset (mm), and the fitted peak.
     ``extra_lateral_mm``: the lateral offsets of the extra searches (config ``midplane.extra_lateral_mm``)."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 3.6), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(6, 3.6), gridspec_kw=dict(left=0.13, right=0.97, bottom=0.15, top=0.91))
     extra = midplane.get("extra", [])
     names = ([f"{v:+g} mm lateral" for v in extra_lateral_mm] if len(extra_lateral_mm) == len(extra)
              else [f"extra search {i + 1}" for i in range(len(extra))])
@@ -156,7 +157,8 @@ def convergence_figure(est: Estimates, truth: dict | None = None) -> bytes:
     so far and against the predicted real-arm time so far (log scale), the targets as dashed lines and, with a
     truth record, the estimates' errors against the true X."""
     plt = _pyplot()
-    fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharey="row", constrained_layout=True)
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharey="row",
+                             gridspec_kw=dict(left=0.09, right=0.98, bottom=0.09, top=0.91, wspace=0.06, hspace=0.32))
     err = truth_errors(est, truth)
     xs = (("n_acquisitions", "acquisitions so far"), ("predicted_time_s", "predicted real-arm time so far (s)"))
     rows = (("sd_rotation_deg", "rotation (°)", est.target_sd_deg, 0),

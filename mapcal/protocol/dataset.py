@@ -353,6 +353,9 @@ class RunDirectory:
         self.config_json = config_json
         self.truth = truth
         self._lock: DirectoryLock | None = None
+        # acquisitions read without their channel data, by file name: ((st_mtime_ns, st_size), Acquisition); a
+        # recorded file is never rewritten (``record`` refuses), so a report reads each once, not once per table
+        self._headers: dict[str, tuple[tuple[int, int], Acquisition]] = {}
 
     def lock(self) -> None:
         """Take this run directory's lock (``.lock``; held until :meth:`unlock` or the end of the process) before
@@ -565,9 +568,20 @@ class RunDirectory:
         return acq
 
     def acquisitions(self, *, rf: bool = True) -> list[Acquisition]:
-        """Every recorded acquisition, sorted by index. ``rf=False`` skips reading the channel data (fast).
-        A damaged file raises InputError naming it; nothing is skipped."""
-        return [self._load(i, file, rf) for i, file in self._files()]
+        """Every recorded acquisition, sorted by index. ``rf=False`` skips reading the channel data (fast; each
+        file is read once per RunDirectory, again only if it changed). A damaged file raises InputError naming
+        it; nothing is skipped."""
+        if rf:
+            return [self._load(i, file, rf) for i, file in self._files()]
+        out = []
+        for i, file in self._files():
+            st = file.stat()
+            stamp = (st.st_mtime_ns, st.st_size)
+            hit = self._headers.get(file.name)
+            if hit is None or hit[0] != stamp:
+                hit = self._headers[file.name] = (stamp, self._load(i, file, rf))
+            out.append(hit[1])
+        return out
 
     def observations(self, include_failed: bool = False, robot: str | None = None) -> Observations:
         """The observations table (docs/formats.md) of the ok acquisitions, in index order: pose = group, point,

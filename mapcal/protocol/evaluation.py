@@ -91,7 +91,9 @@ def residual_figure(path, obs: Observations, result, title: str) -> None:
 
     res = result.residuals_mm
     labels = ("lateral", "axial / range", "elevation")
-    fig, axes = plt.subplots(2, 3, figsize=(12, 6), constrained_layout=True)
+    # fixed margins: matplotlib's constrained layout measures every label's extent and was half of the figure's time
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6), gridspec_kw=dict(left=0.075, right=0.985, bottom=0.08, top=0.89,
+                                                                      wspace=0.3, hspace=0.42))
     for k in range(3):
         r = res[:, k]
         used = np.isfinite(r)
