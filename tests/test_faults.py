@@ -395,14 +395,17 @@ def test_lines_are_bounded_and_scanned_once():
 
 
 def test_an_idle_controller_sleeps(tmp_path):
-    """`mapcal ursim` with nothing to do uses little CPU (it was 0.6 of a core): under 0.2 over 3 s."""
+    """`mapcal ursim` with nothing to do uses little CPU (it was 0.6 of a core in every second): under 0.2 in the
+    quietest of four 1-s windows (on a loaded machine its start-up can run into the first)."""
     cfg = tmp_path / "empty.toml"
     cfg.write_text("")
     with ursim(cfg, "127.0.0.6") as server:
         time.sleep(1.5)  # start-up, then the arm has been at rest for longer than IDLE_AFTER_S
         stat = Path(f"/proc/{server.proc.pid}/stat")
         cpu = lambda: sum(int(v) for v in stat.read_text().rsplit(")", 1)[1].split()[11:13]) / os.sysconf("SC_CLK_TCK")  # noqa: E731
-        c0, t0 = cpu(), time.monotonic()
-        time.sleep(3.0)
-        load = (cpu() - c0) / (time.monotonic() - t0)
-    assert load < 0.2, load
+        loads = []
+        for _ in range(4):
+            c0, t0 = cpu(), time.monotonic()
+            time.sleep(1.0)
+            loads.append((cpu() - c0) / (time.monotonic() - t0))
+    assert min(loads) < 0.2, loads

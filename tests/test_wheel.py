@@ -1,6 +1,10 @@
 """The wheel is a real install: built from this checkout, installed with its dependencies into a fresh venv
-(mapcal itself only from the wheel: no editable install, no system site-packages, no PYTHONPATH), then a short
-rehearsal from an empty folder finds the packaged models and default config."""
+(mapcal itself only from the wheel: no editable install, no system site-packages, no PYTHONPATH); then, from an
+empty folder, the segmenter and its compiler import, a dry run plans and checks every pose on the simulated arm
+(the packaged MuJoCo models and default config) and a geometric rehearsal writes a calibration.
+
+No acoustic rehearsal here: its first run in a new install compiles the segmenter's numba kernels (about 2 min of
+CPU, more than the rest of this test) and reads no file that the ones above do not; the in-tree suite runs it."""
 
 import os
 import shutil
@@ -48,7 +52,13 @@ def test_wheel_installs_into_a_fresh_venv_and_rehearses_from_another_folder(tmp_
     assert all(str(venv) in w for w in where), where  # mapcal, its config and its models all from the venv
     assert all(os.path.isfile(w) for w in where[1:])
 
-    proc = subprocess.run([str(venv / "bin" / "mapcal"), "rehearse", "--config", "tiny.toml", "--out", "run",
-                           "--quiet"], cwd=work, env=env, capture_output=True, text=True, timeout=600)
+    subprocess.run([str(py), "-c", "import numba, rocket_fft, mapcal.acoustics.segmentation"], cwd=work, env=env,
+                   check=True, timeout=120)
+    mapcal = str(venv / "bin" / "mapcal")
+    proc = subprocess.run([mapcal, "run", "--config", "tiny.toml", "--dry-run"], cwd=work, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and "dry run: 32 acquisitions in 8 orientations" in proc.stdout, proc.stderr
+    proc = subprocess.run([mapcal, "rehearse", "--geometric", "--config", "tiny.toml", "--out", "run"], cwd=work,
+                          env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert (work / "run" / "calibration.json").is_file() and (work / "run" / "observations.csv").is_file()
