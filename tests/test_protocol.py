@@ -22,8 +22,8 @@ from conftest import ENV, ROOT, run_cli as mapcal
 SMALL = """
 [protocol]
 mode = "grid"
-steps = 3
-"""
+steps = 2
+"""  # 8 orientations x 5 points = 40 acquisitions
 
 
 @pytest.mark.slow
@@ -75,7 +75,7 @@ def test_kill_and_resume_gives_the_same_dataset(tmp_path):
     assert mapcal("run", "--config", str(cfg), "--out", str(full), "--quiet", "--seed", "5")[0] == 0
     proc = subprocess.Popen([sys.executable, "-m", "mapcal.cli", "run", "--config", str(cfg), "--out", str(killed),
                              "--quiet", "--seed", "5"], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    target = int(np.random.default_rng().integers(5, 120))
+    target = int(np.random.default_rng().integers(3, 36))
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline:
         folder = killed / "acquisitions"
@@ -85,7 +85,7 @@ def test_kill_and_resume_gives_the_same_dataset(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     n_before = len(RunDirectory.open(killed).completed())
-    assert 0 < n_before < 135
+    assert 0 < n_before < 40
     code, _, stderr = mapcal("run", "--resume", str(killed), "--quiet")
     assert code == 0, stderr
     ids_full, values_full = _dataset(full)

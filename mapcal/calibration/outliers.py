@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2 as chi2_dist
+from scipy.special import chdtri  # the chi-square quantile without importing scipy.stats (1 s per process)
 
 from mapcal.config import CalibrationConfig, NoiseModel
 
@@ -108,7 +108,7 @@ def screen(obs: Observations, cfg: CalibrationConfig, x0: np.ndarray, c0: np.nda
     kind = _kinds(ms, obs)
     used = kind >= 0
     dof = used.sum(axis=1)
-    threshold = chi2_dist.ppf(1.0 - cfg.outlier_alpha, np.maximum(dof, 1))
+    threshold = chdtri(np.maximum(dof, 1), cfg.outlier_alpha)  # chi2.ppf(1 - alpha, dof)
     every = np.ones(len(obs), bool)
 
     # 1. robust start: Cauchy in the noise model's sigmas, then in the data's scatter
