@@ -4,7 +4,12 @@ reports it as one line, ``error: ...``, with exit status 2 and no traceback.
 - :class:`InputError` (also a ValueError): bad input (config, table, data file, pose set, command-line option);
   :class:`Unobservable` under it: the data do not determine X to the configured limit;
 - :class:`RigStopped` (also a RuntimeError): the arm or the receiver stopped the run.
+
+A stop by the user (Ctrl-C, SIGTERM, SIGHUP) is a KeyboardInterrupt; :func:`interrupt_in` finds it also where
+compiled code handed it on as a SystemError.
 """
+
+from __future__ import annotations
 
 import re
 
@@ -33,3 +38,21 @@ def plain_numbers(message: str) -> str:
 class Unobservable(InputError):
     """An estimator's data do not determine X to the configured limit (``[calibration] max_sd_rotation_deg``,
     ``max_sd_translation_mm``): it returns no X, and the message is the one-line reason."""
+
+
+def interrupt_name(exc: KeyboardInterrupt) -> str:
+    """The signal a KeyboardInterrupt stands for: "SIGTERM", "SIGHUP" (mapcal.cli's handlers) or Ctrl-C."""
+    return str(exc.args[0]) if exc.args else "Ctrl-C"
+
+
+def interrupt_in(exc: BaseException) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt ``exc`` is or was raised from, else None. A signal that lands while compiled code
+    runs Python (numba unpickling a constant inside a segmentation kernel) reaches the caller as a SystemError
+    whose cause is the KeyboardInterrupt; it is still the user's stop, not a crash."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or (None if exc.__suppress_context__ else exc.__context__)
+    return None

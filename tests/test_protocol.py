@@ -218,6 +218,49 @@ def test_protective_stop_mid_run_keeps_the_data_and_resumes(tmp_path):
     assert run.status()["status"] == "running" and "calibrating" in run.status()["message"]
 
 
+def test_a_signal_that_lands_inside_a_compiled_kernel_is_still_a_clean_stop(tmp_path, monkeypatch, capsys):
+    """SIGHUP while numba's compiled segmenter runs Python (it unpickles a constant) surfaces as a SystemError
+    raised from the KeyboardInterrupt (seen in CI: a traceback and exit 1). It must end the rehearsal as any
+    interrupt does: exit 2, the one-line resume hint, status 'stopped', the acquisitions recorded before it kept."""
+    import signal
+
+    import mapcal.protocol.acquire as acquire
+    from mapcal.cli import main
+
+    real_segment, calls = acquire.segment, {"n": 0}
+
+    def segment_interrupted_at_the_fourth(*args, **kw):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            try:
+                raise KeyboardInterrupt("SIGHUP")
+            except KeyboardInterrupt as ki:  # the chain numba's dispatcher builds
+                raise SystemError("CPUDispatcher(<function coarse_detect>) returned a result with an exception set") from ki
+        return real_segment(*args, **kw)
+
+    monkeypatch.setattr(acquire, "segment", segment_interrupted_at_the_fourth)
+    cfg = tmp_path / "small.toml"
+    cfg.write_text("[protocol]\nmode = 'grid'\nsteps = 2\n[sequence]\nenabled = false\n")
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    try:
+        code = main(["rehearse", "--config", str(cfg), "--out", str(tmp_path / "run"), "--quiet", "--no-recording"])
+    finally:
+        for s, h in handlers.items():  # main installs its stop handlers in this process
+            signal.signal(s, h)
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert code == 2, err
+    assert err[-1] == (f"error: interrupted by SIGHUP; the arm was stopped; everything recorded is kept: resume with "
+                       f"mapcal run --resume {tmp_path / 'run'}"), err
+    assert not any("Traceback" in line for line in err)
+    run = RunDirectory.open(tmp_path / "run")
+    assert run.status()["status"] == "stopped"
+    assert len(run.completed()) == 3  # the fourth never reached the disk; a resume takes it again
+    # a SystemError that no signal caused is a bug and is not dressed up as a stop
+    from mapcal.errors import interrupt_in
+
+    assert interrupt_in(SystemError("bad")) is None
+
+
 HOST = "127.0.0.3"  # a loopback address of its own: a `mapcal ursim` or tests/test_ursim.py on 127.0.0.1 can't interfere
 
 

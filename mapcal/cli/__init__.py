@@ -17,7 +17,7 @@ import sys
 
 from mapcal import __version__
 from mapcal.config import DEFAULT_VIEWER
-from mapcal.errors import MapcalError, plain_numbers
+from mapcal.errors import MapcalError, interrupt_in, interrupt_name, plain_numbers
 
 DESCRIPTION = """\
 Calibrate a robot-held ultrasound probe (X = image_to_tcp) with one active element that pure robot
@@ -278,9 +278,11 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"error: {exc.strerror or exc}: {exc.filename!s}", file=sys.stderr)  # e.g. a full disk
         return 2
-    except KeyboardInterrupt as exc:
-        name = str(exc.args[0]) if exc.args else "Ctrl-C"
-        print(f"error: interrupted by {name}; everything written so far is kept", file=sys.stderr)
+    except (KeyboardInterrupt, SystemError) as exc:  # SystemError: a signal that landed inside compiled code
+        interrupt = interrupt_in(exc)
+        if interrupt is None:
+            raise
+        print(f"error: interrupted by {interrupt_name(interrupt)}; everything written so far is kept", file=sys.stderr)
         return 2
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from mapcal.config import load_config
-from mapcal.errors import InputError
+from mapcal.errors import InputError, interrupt_in, interrupt_name
 from mapcal.fileio import atomic_write_json, atomic_write_text, output_directory
 from mapcal.resources import config_path
 
@@ -117,6 +117,15 @@ def _run(config, config_text, args, *, seed: int, run=None) -> int:
         streamer.close()
 
 
+def _stop_reason(exc: BaseException) -> str | None:
+    """Why the run stopped, for its one-line error: the rig's RigStopped message or the interrupting signal;
+    None for a SystemError that no signal caused (a bug: it propagates in full)."""
+    interrupt = interrupt_in(exc)
+    if interrupt is not None:
+        return f"interrupted by {interrupt_name(interrupt)}"
+    return None if isinstance(exc, SystemError) else str(exc)
+
+
 def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
     from mapcal.protocol.dataset import RunDirectory
     from mapcal.protocol.evaluation import report_run
@@ -133,12 +142,10 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
 
     try:
         rig = make_rig(config, seed)
-    except (RigStopped, KeyboardInterrupt) as exc:  # e.g. no controller: a resumed run is kept as it is
-        if run is None:
+    except (RigStopped, KeyboardInterrupt, SystemError) as exc:  # e.g. no controller: a resumed run is kept as it is
+        why = _stop_reason(exc)
+        if run is None or why is None:
             raise
-        from mapcal.protocol.loop import interrupt_name
-
-        why = f"interrupted by {interrupt_name(exc)}" if isinstance(exc, KeyboardInterrupt) else str(exc)
         raise InputError(f"{why}; the run is unchanged: resume with mapcal run --resume {run.path}") from None
     if getattr(args, "dry_run", False):
         return _dry_run(config, rig)
@@ -170,10 +177,10 @@ def _session(config, config_text, args, *, seed: int, run, streamer) -> int:
             t_seq = time.perf_counter()
             sequence = write_sequence(run, config)
             t_seq = time.perf_counter() - t_seq
-        except (RigStopped, KeyboardInterrupt) as exc:
-            from mapcal.protocol.loop import interrupt_name
-
-            why = f"interrupted by {interrupt_name(exc)}" if isinstance(exc, KeyboardInterrupt) else str(exc)
+        except (RigStopped, KeyboardInterrupt, SystemError) as exc:
+            why = _stop_reason(exc)
+            if why is None:
+                raise
             raise InputError(f"{why}; everything recorded is kept: resume with mapcal run --resume {run.path}") from None
     finally:
         recorder.close()  # a stopped or interrupted run keeps a complete recording of what it did

@@ -17,7 +17,7 @@ from mapcal.acoustics.midplane import midplane_search
 from mapcal.acoustics.segmentation import segment
 from mapcal.calibration.geometry import apply, pose_to_transform_m, transform_m_to_pose
 from mapcal.config import Config
-from mapcal.errors import InputError
+from mapcal.errors import InputError, interrupt_in, interrupt_name
 from mapcal.outputs.recording import NullRecorder
 from mapcal.probe import cad_image_to_tcp_mm
 from mapcal.protocol.backends import Arm, Receiver
@@ -165,11 +165,6 @@ def acquire_all(rig: Rig, config: Config, run: RunDirectory, plan: Plan, pipelin
     bar.close()
 
 
-def interrupt_name(exc: KeyboardInterrupt) -> str:
-    """The signal a KeyboardInterrupt stands for: "SIGTERM", "SIGHUP" (mapcal.cli's handlers) or Ctrl-C."""
-    return str(exc.args[0]) if exc.args else "Ctrl-C"
-
-
 def execute(config: Config, run: RunDirectory, rig: Rig, *, progress: bool = True) -> Plan:
     """Run (or resume) the protocol into ``run``: the midplane search and the plan are made once and stored;
     then every missing acquisition. A stop of the rig, Ctrl-C, SIGTERM or SIGHUP stops the arm and ends the run
@@ -206,10 +201,13 @@ def execute(config: Config, run: RunDirectory, rig: Rig, *, progress: bool = Tru
         pipeline.salvage()  # what is captured goes to disk before the run says it stopped
         run.mark_complete("stopped", message)
         raise RigStopped(message) from None
-    except KeyboardInterrupt as exc:  # Ctrl-C, and SIGTERM / SIGHUP (mapcal.cli turns them into this)
+    except (KeyboardInterrupt, SystemError) as exc:  # Ctrl-C, and SIGTERM / SIGHUP (mapcal.cli turns them into this)
+        interrupt = interrupt_in(exc)
+        if interrupt is None:  # a SystemError of its own: a bug, reported in full
+            raise
         rig.arm.stop()  # first: the arm may be moving
         pipeline.salvage()
-        message = f"interrupted by {interrupt_name(exc)}; the arm was stopped"
+        message = f"interrupted by {interrupt_name(interrupt)}; the arm was stopped"
         run.mark_complete("stopped", message)
         raise RigStopped(message) from None
     except InputError as exc:  # e.g. no signal in the midplane search: the run says why it stopped
