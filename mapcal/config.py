@@ -299,6 +299,12 @@ class ProtocolConfig(Section):
                                 "translation in its worst direction is below this (and target_sd_deg is met), mm")
     max_acquisitions: int = Field(625, ge=10, le=100000, description="adaptive: pose budget, acquisitions "
                                   "(local-search acquisitions included); the default is the grid's 125 x 5")
+    plateau_groups: int = Field(10, ge=0, le=1000, description="adaptive: stop on a plateau (stop reason "
+                                "'plateau') judged over this many refits: their SDs above target, fitted as a power "
+                                "of the acquisitions so far, are projected to the budget; 0: never")
+    plateau_gain: float = Field(0.1, ge=0, lt=1, description="adaptive: a plateau is when the rest of the budget is "
+                                "projected to shrink every SD still above its target by less than this fraction "
+                                "(the SD is then held up by what more poses of this kind do not inform)")
     warmup_step_deg: float = Field(5.0, gt=0, le=15, description="adaptive: the warm-up groups, planned from the "
                                    "CAD X until X is first estimated: the reference orientation and +-this rotation "
                                    "about each image axis, deg")

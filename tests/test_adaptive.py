@@ -19,7 +19,7 @@ from mapcal.probe import cad_image_to_tcp_mm  # noqa: E402
 from mapcal.calibration.geometry import pose_to_transform  # noqa: E402
 from mapcal.protocol.adaptive import (  # noqa: E402
     Estimate, _poses, candidate_information, candidate_rotations, choose_layout, fit_estimate, group_transforms,
-    layout_gains, local_search_offsets, online_observations, x_log_det_cov)
+    layout_gains, local_search_offsets, online_observations, plateau_gain, stop_reason, x_log_det_cov)
 from mapcal.protocol.plan import layout_offsets_mm, path_times  # noqa: E402
 from mapcal.protocol.evaluation import run_observations  # noqa: E402
 from mapcal.protocol.visibility import predict_visibility  # noqa: E402
@@ -313,6 +313,32 @@ def test_a_loose_target_stops_early(tmp_path):
     last = doc["estimates"][-1]
     assert last["sd_rotation_deg"] < 1.0 and last["sd_translation_mm"] < 1.0
     assert len(run.completed()) == last["n_acquisitions"] < 200
+
+
+def _history(n, sd_rotation_deg, sd_translation_mm):
+    return [{"n_acquisitions": int(k), "sd_rotation_deg": float(r), "sd_translation_mm": float(t)}
+            for k, r, t in zip(n, sd_rotation_deg, sd_translation_mm)]
+
+
+def test_a_plateau_above_the_target_stops_the_run_and_steady_progress_does_not():
+    """The plateau rule (protocol.plateau_groups, plateau_gain): SDs that still fall as 1/sqrt(n) continue the run;
+    a rotation SD held at 0.055 deg (as the default rig's seeds 1, 3, 4 showed from ~120 acquisitions to the
+    616-acquisition budget) stops it with "plateau"; an SD already below target does not count."""
+    config = sim_config()  # target 0.05 deg / 0.05 mm, budget 625, 10 groups, gain 0.1
+    n = 100 + 5 * np.arange(10)
+    falling = _history(n, 0.07 * np.sqrt(100 / n), 0.06 * np.sqrt(100 / n))
+    gain = plateau_gain(falling, config)
+    assert gain == pytest.approx(1 - np.sqrt(n[-1] / 625), rel=1e-6)  # SD ∝ n^-1/2 extrapolated to the budget
+    assert stop_reason(None, config, int(n[-1]), falling) is None
+    flat = _history(n, np.full(10, 0.055) + 1e-4 * np.sin(n), 0.045 * np.sqrt(100 / n))
+    assert plateau_gain(flat, config) < 0.01  # only the rotation is above target; it does not fall
+    assert stop_reason(None, config, int(n[-1]), flat) == "plateau"
+    assert plateau_gain(flat[:9], config) is None  # fewer estimates than plateau_groups
+    assert plateau_gain(_history(n, np.full(10, 0.04), np.full(10, 0.04)), config) is None  # both below target
+    rising = _history(n, np.linspace(0.055, 0.06, 10), np.full(10, 0.04))  # an SD that grows is no progress
+    assert plateau_gain(rising, config) == 0.0
+    off = config.model_copy(update={"protocol": config.protocol.model_copy(update={"plateau_groups": 0})})
+    assert stop_reason(None, off, int(n[-1]), flat) is None
 
 
 def test_a_missed_first_acquisition_gets_a_local_search(reference, tmp_path):

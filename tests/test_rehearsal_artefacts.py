@@ -57,7 +57,7 @@ def test_default_rehearsal_with_artefacts_meets_the_x_goal_on_5_seeds(tmp_path):
     t0 = time.perf_counter()
     runs = _rehearse_all(tmp_path)
     wall = time.perf_counter() - t0
-    errors, excluded, found, sds = {}, {}, {}, {}
+    errors, excluded, found, sds, stops = {}, {}, {}, {}, {}
     for name, (code, out, err) in sorted(runs.items()):
         seed = int(name[1:])
         assert code == 0, f"seed {seed}: {err.strip().splitlines()[-1] if err.strip() else out}"
@@ -77,8 +77,12 @@ def test_default_rehearsal_with_artefacts_meets_the_x_goal_on_5_seeds(tmp_path):
         assert gross <= named, (seed, gross - named)
         assert len(named - gross) <= 0.02 * cal["n_acquisitions"], (seed, named - gross)
         excluded[seed] = (len(gross), cal["n_excluded"])
+        # the run stops when it is done, not at the budget: on the target, or on a plateau (seeds 1, 3 and 4 held
+        # the rotation SD at ~0.055 deg from ~120 acquisitions to the 616-acquisition budget before the rule)
+        stops[seed] = (json.loads((run / "estimates.json").read_text())["stop_reason"], cal["n_acquisitions"])
+        assert stops[seed][0] in ("target_sd", "plateau") and stops[seed][1] < 300, (seed, stops[seed])
     print(f"\n5 rehearsals in {wall:.0f} s; X errors (deg, mm) {errors}; reported SDs {sds}; found {found}; "
-          f"(gross rows, excluded) {excluded}")
+          f"(gross rows, excluded) {excluded}; (stop reason, acquisitions) {stops}")
     rot = np.array([e[0] for e in errors.values()])
     t = np.array([e[1] for e in errors.values()])
     assert np.all(rot < 0.2) and np.all(t < 0.3), errors

@@ -22,9 +22,11 @@ from mapcal.errors import InputError
 
 FORMAT = "mapcal.estimates/1"
 FILENAME = "estimates.json"
-STOP_REASONS = (None, "target_sd", "budget", "no_candidates")
+STOP_REASONS = (None, "target_sd", "budget", "plateau", "no_candidates")
 STOP_TEXT = {None: "not stopped (the run was interrupted, or is still under way)",
              "target_sd": "the predicted SD of X reached the target", "budget": "the pose budget was spent",
+             "plateau": "the SD of X stopped shrinking: the rest of the budget was projected to reduce it by less "
+                        "than protocol.plateau_gain (what holds it up is not informed by more poses of this kind)",
              "no_candidates": "no candidate pose was predicted visible any more"}
 _ENTRY_KEYS = {"group": int, "n_acquisitions": int, "n_found": int, "image_to_tcp": (4, 4),
                "element_in_base_mm": (3,), "covariance": (6, 6), "sd_rotation_deg": float,

@@ -407,15 +407,44 @@ def _estimate_entry(group: int, est: Estimate, n_acq: int, n_found: int, time_s:
             "sd_translation_mm": sd.translation_mm, "predicted_time_s": float(time_s)}
 
 
-def stop_reason(estimate: Estimate | None, config: Config, n_acquisitions: int) -> str | None:
+def stop_reason(estimate: Estimate | None, config: Config, n_acquisitions: int, history: list | None = None
+                ) -> str | None:
     """"target_sd" when both worst-direction SDs are below target, "budget" when the next group (with its local
-    search) would exceed ``protocol.max_acquisitions``, else None."""
+    search) would exceed ``protocol.max_acquisitions``, "plateau" when the estimates so far (``history``: the
+    estimates.json entries) project that the rest of the budget cannot shrink the SDs still above target by
+    ``protocol.plateau_gain`` (:func:`plateau_gain`), else None."""
     p = config.protocol
     if estimate is not None and estimate.sd.rotation_deg < p.target_sd_deg and estimate.sd.translation_mm < p.target_sd_mm:
         return "target_sd"
     if n_acquisitions + p.n_points + len(local_search_offsets(config)) > p.max_acquisitions:
         return "budget"
+    gain = plateau_gain(history or [], config)
+    if gain is not None and gain < p.plateau_gain:
+        return "plateau"
     return None
+
+
+def plateau_gain(history: list, config: Config) -> float | None:
+    """The largest fraction by which the rest of the budget is projected to shrink an SD of X still above its
+    target, from the last ``protocol.plateau_groups`` estimates (estimates.json entries): log SD fitted as a line
+    in log acquisitions (SD ∝ n^b; b = −1/2 while every group adds the same information, → 0 when the SD is held
+    up by something the new poses do not inform), extrapolated to ``max_acquisitions``. None while there are too
+    few estimates or they span less than 20 % more acquisitions (the fit would be noise)."""
+    p = config.protocol
+    k = p.plateau_groups
+    if k < 2 or len(history) < k:
+        return None
+    last = history[-k:]
+    n = np.array([e["n_acquisitions"] for e in last], float)
+    if n[-1] < 1.2 * n[0]:
+        return None
+    sds = np.array([[e["sd_rotation_deg"], e["sd_translation_mm"]] for e in last], float)
+    above = sds[-1] >= np.array([p.target_sd_deg, p.target_sd_mm])
+    if not above.any():
+        return None
+    log_n = np.log(n) - np.log(n).mean()
+    slope = log_n @ (np.log(sds[:, above]) - np.log(sds[:, above]).mean(axis=0)) / (log_n @ log_n)
+    return float(np.max(1.0 - (p.max_acquisitions / n[-1]) ** np.minimum(slope, 0.0)))
 
 
 def run_adaptive(rig, config: Config, run: RunDirectory, midplane: dict, pipeline: Pipeline, *,
@@ -531,7 +560,7 @@ def run_adaptive(rig, config: Config, run: RunDirectory, midplane: dict, pipelin
         if g < len(stored):
             decision = stored[g]
         else:
-            stop = stop_reason(estimate, config, len(acqs))
+            stop = stop_reason(estimate, config, len(acqs), estimates)
             if stop is not None:
                 break
             if estimate is None and g < n_warmup:  # warm-up groups until X is first determined
