@@ -46,9 +46,10 @@ def interrupt_name(exc: KeyboardInterrupt) -> str:
 
 
 def interrupt_in(exc: BaseException) -> KeyboardInterrupt | None:
-    """The KeyboardInterrupt ``exc`` is or was raised from, else None. A signal that lands while compiled code
-    runs Python (numba unpickling a constant inside a segmentation kernel) reaches the caller as a SystemError
-    whose cause is the KeyboardInterrupt; it is still the user's stop, not a crash."""
+    """The KeyboardInterrupt ``exc`` is or was raised from (its ``__cause__`` / unsuppressed ``__context__``
+    chain), else None. A signal that lands while compiled code runs Python (a numba segmentation kernel calling
+    its ``_numba_unpickle``) reaches the caller as a SystemError raised from the KeyboardInterrupt; it is still
+    the user's stop, not a crash."""
     seen = set()
     while exc is not None and id(exc) not in seen:
         if isinstance(exc, KeyboardInterrupt):
