@@ -219,7 +219,7 @@ def test_protective_stop_mid_run_keeps_the_data_and_resumes(tmp_path):
 
 
 def test_a_signal_that_lands_inside_a_compiled_kernel_is_still_a_clean_stop(tmp_path, monkeypatch, capsys):
-    """SIGHUP while numba's compiled segmenter runs Python (it unpickles a constant) surfaces as a SystemError
+    """SIGHUP while numba's compiled segmenter runs Python (its _numba_unpickle) surfaces as a SystemError
     raised from the KeyboardInterrupt (seen in CI: a traceback and exit 1). It must end the rehearsal as any
     interrupt does: exit 2, the one-line resume hint, status 'stopped', the acquisitions recorded before it kept."""
     import signal

@@ -77,8 +77,8 @@ def test_default_rehearsal_with_artefacts_meets_the_x_goal_on_5_seeds(tmp_path):
         assert gross <= named, (seed, gross - named)
         assert len(named - gross) <= 0.02 * cal["n_acquisitions"], (seed, named - gross)
         excluded[seed] = (len(gross), cal["n_excluded"])
-        # the run stops when it is done, not at the budget: on the target, or on a plateau (seeds 1, 3 and 4 held
-        # the rotation SD at ~0.055 deg from ~120 acquisitions to the 616-acquisition budget before the rule)
+        # the run stops when it is done, not at the budget: on the target, or on a plateau (before the rule seeds 1,
+        # 3 and 4 ran to the 616-acquisition budget; seed 4's rotation SD stayed at 0.054-0.057 deg from 121 on)
         stops[seed] = (json.loads((run / "estimates.json").read_text())["stop_reason"], cal["n_acquisitions"])
         assert stops[seed][0] in ("target_sd", "plateau") and stops[seed][1] < 300, (seed, stops[seed])
     print(f"\n5 rehearsals in {wall:.0f} s; X errors (deg, mm) {errors}; reported SDs {sds}; found {found}; "
