@@ -182,6 +182,46 @@ def test_competing_arrival_is_reported():
     assert arrivals.flag_text(arrivals.COMPETING | arrivals.CLIPPED) == "competing+clipped"
 
 
+def _linear_records(cd):
+    """The coarse decisions of segment(cd) for the linear array: one per pass (the second: the retry on every
+    element), with the result."""
+    arrivals.RECORDER = []
+    try:
+        r = segment(cd)
+        return [x for x in arrivals.RECORDER if x["coarse_idx"].size == 32 or x["coarse_idx"].size == 128], r
+    finally:
+        arrivals.RECORDER = None
+
+
+@pytest.mark.parametrize("spread", [0, 2])
+def test_a_lone_earlier_detection_is_re_decided_only_if_the_elements_beside_it_see_it(spread):
+    """An earlier burst on ONE coarse element inside the aperture (what detection noise gives in 10-20 % of
+    acquisitions) is not re-decided on every element; the same burst on that element and the two beside it on each
+    side (an arrival spans neighbouring elements) is. Either way the direct wave stays the pick."""
+    p = np.array([2.0, 30.0, 0.0])
+    cfg = config_at(30.0, p, {}, biplane=False)
+    cd = synthesize(p[None], cfg, np.random.default_rng(11), source_axis_in_image=FACING_PROBE)
+    (first,), ref = _linear_records(cd)
+    assert first["support"][0] >= 8 and not first["ambiguous"][0]
+    el = int(first["coarse_idx"][16])  # a coarse element in the middle of the arrival's aperture
+    shift = int(round(12.0 / (cd.sos * 1e3) * cd.fs))  # 12 mm earlier
+    rf = cd.rf.astype(np.int32)
+    rows = np.arange(el - spread, el + spread + 1)
+    rf[0, rows, :-shift] += (0.3 * rf[0, rows, shift:]).astype(np.int32)  # a weaker copy, 12 mm early
+    burst = type(cd)(**{**cd.__dict__, "rf": np.clip(rf, -32768, 32767).astype(np.int16)})
+    recs, r = _linear_records(burst)
+    i16 = 16
+    assert recs[0]["pool_earliest"][0][i16]  # the burst is detected on its coarse element ...
+    d_direct = np.hypot(cd.elements_mm[el, 0] - p[0], p[1])
+    assert recs[0]["d_earliest"][0][i16] == pytest.approx(d_direct - 12.0, abs=0.5)
+    assert recs[0]["pool_earliest"][0].sum() >= 8  # ... and the direct wave on the others
+    if spread == 0:
+        assert len(recs) == 1 and recs[0]["unconfirmed"][0] and not recs[0]["ambiguous"][0]
+    else:
+        assert len(recs) == 2 and recs[1]["coarse_idx"].size == 128 and not recs[0]["unconfirmed"][0]
+    assert r.ok[0] and abs(r.range_mm[0] - ref.range_mm[0]) < 0.01 and abs(r.lateral_mm[0] - ref.lateral_mm[0]) < 0.01
+
+
 def test_rmse_within_1_5x_the_cramer_rao_bound_with_artefacts():
     p = np.array([3.0, 35.0, 0.4])
     cfg = config_at(20.0, p, REALISTIC, biplane=False)

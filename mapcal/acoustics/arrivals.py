@@ -56,6 +56,8 @@ class Choice:
     ambiguous: np.ndarray  # an earlier arrival fits but with too little support in the subset: retry on all elements
     inliers: np.ndarray | None = None  # (A, nc) the taken hypothesis's supporting coarse elements
     looked_back: np.ndarray | None = None  # (A,) the look-back moved the pick to an earlier, weaker arrival
+    lone: np.ndarray | None = None  # (A,) coarse index of a lone earlier detection, the only cause of ambiguous; −1
+    unconfirmed: np.ndarray | None = None  # (A,) that lone detection not seen beside it: noise, not re-decided
 
 
 def choose(line, d_s, strength_s, d_e, strength_e, idx, u_s, u_e, tol_mm: float, cfg) -> Choice:
@@ -71,11 +73,39 @@ def choose(line, d_s, strength_s, d_e, strength_e, idx, u_s, u_e, tol_mm: float,
 
     par = np.array([2, cfg.min_range_mm, tol_mm, _MIN_SUPPORT, _SUPPORT_FRACTION, cfg.huber_k, cfg.reject_sigmas],
                    float)
-    theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, take_e, competing, support, support_other, ambiguous = \
+    theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, take_e, competing, support, support_other, ambiguous, lone = \
         kernels.coarse_line(line.a[idx], d_s, strength_s, d_e, strength_e, u_s, u_e, line.E, idx, par)
     t = take_e[:, None]
     return Choice(np.where(t, theta_e, theta_s), ok_e | ok_s, competing, np.where(t, theta_s, theta_e), support,
-                  support_other, take_e, ambiguous, np.where(t, inl_e, inl_s))
+                  support_other, take_e, ambiguous, np.where(t, inl_e, inl_s), lone=lone,
+                  unconfirmed=np.zeros(lone.shape, bool))
+
+
+def confirm_lone(choice: Choice, line, ch, rf, t0, noise, detect_db: float) -> None:
+    """An acquisition that is ambiguous only through ONE earlier detection inside the taken arrival's aperture
+    (``choice.lone``) is re-decided on every element only if the elements beside it (two each side) see it too:
+    decimated matched-filter power at the detection level within two pitches' moveout (plus 3 lags) of its lag.
+    A direct wave spans neighbouring elements; detection noise does not (at 10 dB, noise crosses the level once in
+    ~20 000 lags: a one-element false alarm before the arrival in ~10-20 % of acquisitions, each a full re-decision
+    before). Clears ``ambiguous`` and sets ``unconfirmed`` in place where not confirmed (compiled:
+    mapcal.acoustics.segmentation.kernels.confirm_lone). rf (A, n, S) the array's data, t0 (A,) s, noise (A,) the
+    coarse noise (fine |z|² units)."""
+    from mapcal.acoustics.segmentation import kernels  # noqa: PLC0415
+
+    q = np.flatnonzero(choice.ok & (choice.lone >= 0))
+    if not q.size:
+        return
+    el = ch.coarse_idx[choice.lone[q]]
+    rows = el[:, None] + np.array([-2, -1, 1, 2])
+    rows = np.where((rows >= 0) & (rows < line.n), rows, -1).astype(np.int64)
+    lag = ch.decimated_lag(ch.earliest[0][q, choice.lone[q]], t0[q])
+    pitch = float(np.min(np.abs(np.diff(line.a)))) if line.n > 1 else 0.0
+    half = np.ceil(2 * pitch / (ch.dec * ch.c / ch.fs)) + 3
+    thr = 10 ** (detect_db / 10) * noise[q] / (2.0 / ch.dec) ** 2  # coarse_detect's threshold, decimated |z|²
+    seen = kernels.confirm_lone(rf[q], rows, np.ascontiguousarray(lag, float), ch.band[0], ch.H_band,
+                                np.ascontiguousarray(thr, float), float(half))
+    choice.ambiguous[q[~seen]] = False
+    choice.unconfirmed[q[~seen]] = True
 
 
 def look_back(choice: Choice, line, ch, min_range_mm: float, enabled: bool = True) -> None:
@@ -130,7 +160,8 @@ def _record(choice: Choice, ch) -> None:
     if RECORDER is not None:
         RECORDER.append(dict(coarse_idx=ch.coarse_idx, theta=choice.theta.copy(), theta_other=choice.theta_other.copy(),
                              competing=choice.competing.copy(), earliest_taken=choice.earliest_taken.copy(),
-                             looked_back=choice.looked_back.copy(), ambiguous=choice.ambiguous.copy(), support=choice.support.copy(),
+                             looked_back=choice.looked_back.copy(), ambiguous=choice.ambiguous.copy(),
+                             unconfirmed=choice.unconfirmed.copy(), support=choice.support.copy(),
                              support_other=choice.support_other.copy(), d_earliest=ch.earliest[0].copy(),
                              pool_earliest=ch.earliest[1] > 0, no_moveout=ch.earliest[2].copy(),
                              d_strongest=ch.strongest[0].copy(), pool_strongest=ch.strongest[1] > 0))

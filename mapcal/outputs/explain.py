@@ -104,6 +104,12 @@ def explain(data, index: int, settings, path) -> str:
         lines.insert(0, f"chosen: {why}; support {rec['support'][0]} of {ci.size} coarse elements")
         if rec["no_moveout"][0]:
             lines.append("a no-moveout arrival (feed-through) was removed")
+        if len(lin) > 1:
+            lines.append(f"re-decided with the coarse search on every element (the {lin[0]['coarse_idx'].size}-element "
+                         "subset found no arrival, too little support, or an earlier detection it did not explain)")
+        elif lin and lin[0]["unconfirmed"][0]:
+            lines.append("one earlier detection inside the aperture, not seen on the elements beside it: taken as "
+                         "noise (not re-decided on every element)")
     if res.ok[0]:
         ax.plot(el, _curve(x, res.lateral_mm[0], res.range_mm[0]), "-", color="lime", lw=1.2, label="fitted arrival")
         lines.insert(0, f"arrival: lateral {res.lateral_mm[0]:.3f} mm, range {res.range_mm[0]:.3f} mm, "

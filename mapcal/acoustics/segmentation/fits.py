@@ -147,6 +147,8 @@ def _linear_part(lin: _Channels, line: _Line, rf, t0, stage: int, cfg, prior=Non
     choice = arrivals.choose(line, d_c, strength, d_e, strength_e, lin.coarse_idx,
                              _draws(cfg.seed, cfg.ransac_hypotheses, stage),
                              _draws(cfg.seed, cfg.ransac_hypotheses, stage + 1), tol, cfg)
+    if lin.keep_raw:  # a retry on every element follows: a lone earlier detection must be seen beside it first
+        arrivals.confirm_lone(choice, line, lin, rf, t0, noise, cfg.detect_db)
     arrivals.look_back(choice, line, lin, cfg.min_range_mm, cfg.look_back)  # a weak direct wave before the taken one
     theta_c, ok_c = choice.theta, choice.ok
     fit = _ArrayFit(lin, line, None, cfg, rf, t0, noise)

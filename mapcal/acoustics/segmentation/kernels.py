@@ -1044,13 +1044,16 @@ def choose_arrival(a, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, tol_mm, d_e, p
                    support_fraction):
     """mapcal.acoustics.arrivals.choose per acquisition: between the hypothesis fitted to each channel's earliest
     peak (e) and to its strongest (s), θ = (l, r²) (A, 2), ok (A,), inliers (A, nc) on the coarse elements at
-    coordinates a (nc,) mm. Returns take_e, competing, support, support_other, ambiguous (A,)."""
+    coordinates a (nc,) mm. Returns take_e, competing, support, support_other, ambiguous (A,) and lone (A,): the
+    coarse index of the one earlier detection inside the taken arrival's aperture where that alone makes the
+    acquisition ambiguous, else −1 (``confirm_lone`` checks it on the neighbouring elements)."""
     A, nc = inl_e.shape
     take = np.zeros(A, np.bool_)
     competing = np.zeros(A, np.bool_)
     support = np.zeros(A, np.int64)
     support_o = np.zeros(A, np.int64)
     ambiguous = np.zeros(A, np.bool_)
+    lone = np.full(A, -1, np.int64)
     for q in range(A):
         ne, ns, nu = 0, 0, 0
         diff, n_same = 0.0, 0
@@ -1086,15 +1089,19 @@ def choose_arrival(a, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, tol_mm, d_e, p
         for i in range(nc):
             n_in += inl[i]
         seen = 0
+        n_early, i_early = 0, -1
         for i in range(nc):
             seen += inl[i]
             inside = (seen > 0 and seen < n_in) or inl[i]
             if inside and pool_e[q, i]:
                 d_taken = np.sqrt(max((a[i] - th[0]) ** 2 + max(th[1], 0.0), 1e-12))
                 if d_e[q, i] < d_taken - tol_mm:
-                    amb = True
-        ambiguous[q] = amb
-    return take, competing, support, support_o, ambiguous
+                    n_early += 1
+                    i_early = i
+        if n_early == 1 and not amb:
+            lone[q] = i_early
+        ambiguous[q] = amb or n_early > 0
+    return take, competing, support, support_o, ambiguous, lone
 
 
 @_kernel()
@@ -1274,6 +1281,39 @@ def coarse_power(rf, rows, cols, lo, H_band, pw, block):
 
 
 @_kernel()
+def confirm_lone(rf, rows, lag, lo, H_band, thr, half):
+    """Whether a lone earlier coarse detection is seen on the elements beside it (fits._confirm_lone): for each
+    acquisition a with rows[a] (A, k) ≥ 0 (the detecting element's neighbours in rf (A, n, S); −1: none), their
+    decimated matched-filter power (``coarse_power``, the same transforms) reaches thr[a] (pw units) at a lag
+    within ±half of lag[a] (decimated lags). Returns (A,) bool, False where rows[a] is all −1."""
+    A, k = rows.shape
+    m = H_band.shape[0]
+    out = np.zeros(A, np.bool_)
+    for a in range(A):
+        nr = 0
+        for j in range(k):
+            nr += rows[a, j] >= 0
+        if nr == 0:
+            continue
+        r = np.empty(nr, np.int64)
+        nr = 0
+        for j in range(k):
+            if rows[a, j] >= 0:
+                r[nr] = rows[a, j]
+                nr += 1
+        pw = np.empty((1, nr, m), np.float32)
+        coarse_power(rf[a : a + 1], r, np.arange(nr), lo, H_band, pw, 1)
+        k0 = max(int(np.floor(lag[a] - half)), 0)
+        k1 = min(int(np.ceil(lag[a] + half)), m - 1)
+        t = np.float32(thr[a])
+        for j in range(nr):
+            for kk in range(k0, k1 + 1):
+                if pw[0, j, kk] >= t:
+                    out[a] = True
+    return out
+
+
+@_kernel()
 def windows(rf, theta, E, t0, geom, G, N, H_fine, block):
     """Fine windows of N samples around the one-way paths d_pred (A, n) mm of θ (A, p) to the elements E
     (``predict_paths``) in rf (A, n, S)
@@ -1416,7 +1456,7 @@ def coarse_line(a, d_s, st_s, d_e, st_e, u_s, u_e, E, idx, par):
     ``ransac_line_fit`` on each channel's strongest (d_s, st_s) and earliest (d_e, st_e) peak (A, nc) with the
     draws u_s, u_e, then ``choose_arrival``. a (nc,) the coarse elements' coordinates, idx (nc,) their indices
     in E (n, 1). par = (min_score, min_range_mm, tol_mm, min_support, support_fraction, huber_k, reject_sigmas).
-    Returns θ_e, ok_e, inl_e, θ_s, ok_s, inl_s, take_e, competing, support, support_other, ambiguous."""
+    Returns θ_e, ok_e, inl_e, θ_s, ok_s, inl_s, take_e, competing, support, support_other, ambiguous, lone."""
     ms, r_min, tol, n_sup, f_sup, hk, rej = int(par[0]), par[1], par[2], int(par[3]), par[4], par[5], par[6]
     theta_s, ok_s, inl_s = ransac_line_fit(a, d_s, st_s, u_s, ms, r_min, tol, False, n_sup, f_sup, E, idx, 4, hk, rej,
                                            True, 1)
@@ -1427,9 +1467,9 @@ def coarse_line(a, d_s, st_s, d_e, st_e, u_s, u_e, E, idx, par):
     for q in range(A):
         for i in range(nc):
             pool_e[q, i] = st_e[q, i] > 0
-    take, competing, support, support_o, ambiguous = choose_arrival(a, theta_e, ok_e, inl_e, theta_s, ok_s, inl_s,
-                                                                    tol, d_e, pool_e, n_sup, f_sup)
-    return theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, take, competing, support, support_o, ambiguous
+    take, competing, support, support_o, ambiguous, lone = choose_arrival(a, theta_e, ok_e, inl_e, theta_s, ok_s,
+                                                                          inl_s, tol, d_e, pool_e, n_sup, f_sup)
+    return theta_e, ok_e, inl_e, theta_s, ok_s, inl_s, take, competing, support, support_o, ambiguous, lone
 
 
 @_kernel()
