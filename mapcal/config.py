@@ -539,10 +539,23 @@ class MidplaneConfig(Section):
                                     "scan about the midplane the estimate predicts, mm")
     adaptive_step_mm: float = Field(0.25, gt=0, le=5, description="adaptive protocol: step of that scan, mm")
     expected_element_image_mm: Vec3 = Field(
-        (0.0, 30.0, 0.0), description="where the element is expected in the image at home (dry-run planning only)")
+        (0.0, 30.0, 0.0), description="where the element is expected in the image at home (dry-run planning, and "
+        "the point the probe turns about while find_tilts_deg looks for it)")
+    find_span_mm: float = Field(12.0, gt=0, le=50, description="when the first search at home sees no arrival: the "
+                                "wider elevational scan tried at home and at each probe tilt, mm")
+    find_step_mm: float = Field(1.0, gt=0, le=10, description="that scan's step, mm")
+    find_tilts_deg: list[float] = Field(
+        default_factory=lambda: [5.0, 10.0], max_length=5, description="then the probe is turned about the element's "
+        "expected position by every pair of {0, ±t} (about the CAD image lateral and elevation axes), nearest first, "
+        "until the wider scan sees the element (a holder far off its CAD pose); [] only widens the scan")
 
     @model_validator(mode="after")
     def _adaptive_step(self):
+        if self.find_step_mm > self.find_span_mm:
+            raise ValueError(f"midplane.find_step_mm ({self.find_step_mm:g}) must be <= midplane.find_span_mm "
+                             f"({self.find_span_mm:g})")
+        if any(not 0 < t <= 30 for t in self.find_tilts_deg):
+            raise ValueError(f"midplane.find_tilts_deg {self.find_tilts_deg}: each must be in (0, 30] deg")
         if self.adaptive_step_mm > self.adaptive_span_mm:
             raise ValueError(f"midplane.adaptive_step_mm ({self.adaptive_step_mm:g}) must be <= "
                              f"midplane.adaptive_span_mm ({self.adaptive_span_mm:g})")

@@ -3,7 +3,10 @@ real-arm time (motion + settle, the same model for both: mapcal.protocol.plan.es
 recorded poses in the order they were taken, from the midplane pose), X error against truth and its ratio to the
 Cramér-Rao bound of the run's own rows, and the time the adaptive run needed to first reach the grid run's X
 accuracy (from its estimates.json). Goal (issue 17): the adaptive run reaches the grid's X accuracy in at most
-one third of the grid's real-arm time.
+one third of the grid's real-arm time. Third mode, "adaptive to grid SD": the adaptive run of each seed asked for
+the accuracy that seed's grid run gave (``protocol.target_sd_deg`` / ``target_sd_mm`` = the grid's worst-direction
+SDs; everything else the default, the plateau stop included): its arm time over the grid's, and its RMS error
+beside the grid's, read the goal directly.
 
     python scripts/bench_protocol.py [--seeds 10] [--workers 2] [--out bench-out/protocol.json] [--keep DIR]
 
@@ -43,6 +46,7 @@ RIGS = {"default": {}, "mount 10 mm / 10°": {"simulation": {"mount_error_mm": [
                                              # such a holder needs the larger warm-up turns (docs/protocol.md)
                                              "protocol": {"warmup_step_deg": 5.0}}}
 MODES = ("grid", "adaptive")
+TO_GRID = "adaptive to grid SD"  # the adaptive run with the seed's grid SDs as its targets (after the grid run)
 
 
 def _toml_value(v) -> str:
@@ -180,9 +184,10 @@ def summarise(results: dict, seeds) -> tuple[str, dict]:
              "| error / CRLB (rot, trans) | error / reported SD (rot, trans) | failed |", "|---" * 9 + "|"]
     summary = {}
     for rig in RIGS:
-        for mode in MODES:
-            rows = [results[(rig, mode, s)] for s in seeds if "failed" not in results[(rig, mode, s)]]
-            failed = len(seeds) - len(rows)
+        for mode in MODES + (TO_GRID,):
+            rows = [results[(rig, mode, s)] for s in seeds
+                    if (rig, mode, s) in results and "failed" not in results[(rig, mode, s)]]
+            failed = sum("failed" in results.get((rig, mode, s), {}) for s in seeds)
             if not rows:
                 lines.append(f"| {rig} | {mode} | - | - | - | - | - | - | {failed} |")
                 continue
@@ -198,12 +203,13 @@ def summarise(results: dict, seeds) -> tuple[str, dict]:
                          f"| {rot / sd[0]:.2f}, {tra / sd[1]:.2f} | {failed} |")
     lines += ["", "| rig | adaptive / grid arm time (medians) | adaptive / grid X error (RMS rot, trans) | arm time for "
               "the adaptive run's SD to reach the grid run's (worst direction), / grid time (median over seeds) | arm "
-              "time for the adaptive runs' RMS error to reach the grid runs', / grid time | goal (<= 1/3) |",
-              "|---|---|---|---|---|---|"]
+              "time for the adaptive runs' RMS error to reach the grid runs', / grid time | adaptive asked for the "
+              "grid's SD: arm time / grid's (median over seeds), RMS error / grid's (rot, trans) | goal (<= 1/3) |",
+              "|---|---|---|---|---|---|---|"]
     for rig in RIGS:
         g, a = summary.get((rig, "grid")), summary.get((rig, "adaptive"))
         if not g or not a:
-            lines.append(f"| {rig} | - | - | - | - | not measured |")
+            lines.append(f"| {rig} | - | - | - | - | - | not measured |")
             continue
         reach, traces, grid_t = [], [], []
         for s in seeds:
@@ -218,10 +224,24 @@ def summarise(results: dict, seeds) -> tuple[str, dict]:
         err_f = error_reach_fraction(traces, grid_t, g["rotation_error_rms_deg"], g["translation_error_rms_mm"])
         summary[(rig, "sd_reach_fraction")] = sd_med
         summary[(rig, "error_reach_fraction")] = err_f
+        # the adaptive run asked for the grid's SD, on the seeds where both ran: arm time and error beside the grid's
+        both = [s for s in seeds if "failed" not in results[(rig, "grid", s)]
+                and "failed" not in results.get((rig, TO_GRID, s), {"failed": "not run"})]
+        to_grid = "-"
+        met = max(sd_med, err_f) <= 1 / 3
+        if both:
+            t_ratio = float(np.median([results[(rig, TO_GRID, s)]["arm_time_s"] / results[(rig, "grid", s)]["arm_time_s"]
+                                       for s in both]))
+            e_ratio = [_rms([results[(rig, TO_GRID, s)][k] for s in both]) / _rms([results[(rig, "grid", s)][k]
+                                                                                  for s in both])
+                       for k in ("rotation_error_deg", "translation_error_mm")]
+            summary[(rig, "to_grid")] = {"arm_time_ratio": t_ratio, "error_ratio": e_ratio, "seeds": both}
+            to_grid = f"{t_ratio:.2f}, {e_ratio[0]:.2f} / {e_ratio[1]:.2f} ({len(both)} seeds)"
+            met = met or (t_ratio <= 1 / 3 and max(e_ratio) <= 1.0)
         lines.append(f"| {rig} | {a['arm_time_s'] / g['arm_time_s']:.2f} | "
                      f"{a['rotation_error_rms_deg'] / g['rotation_error_rms_deg']:.2f}, "
                      f"{a['translation_error_rms_mm'] / g['translation_error_rms_mm']:.2f} | {sd_med:.2f} | "
-                     f"{err_f:.2f} | {'met' if max(sd_med, err_f) <= 1 / 3 else 'NOT met'} |")
+                     f"{err_f:.2f} | {to_grid} | {'met' if met else 'NOT met'} |")
     return "\n".join(lines), {f"{k[0]}|{k[1]}": v for k, v in summary.items()}
 
 
@@ -247,6 +267,21 @@ def main():
         with ThreadPoolExecutor(args.workers) as pool:
             for rig, mode, seed, res in tqdm(pool.map(rehearse, jobs), total=len(jobs), desc="rehearsals"):
                 results[(rig, mode, seed)] = res
+            # then each seed's adaptive run asked for the accuracy its grid run gave
+            later = []
+            for i, (rig, over) in enumerate(RIGS.items()):
+                for s in seeds:
+                    g = results[(rig, "grid", s)]
+                    if "failed" in g:
+                        continue
+                    cfg = base / f"rig{i}-to-grid-s{s}.toml"
+                    cfg.write_text(config_text({**over, "protocol": {
+                        **over.get("protocol", {}), "mode": "adaptive",
+                        "target_sd_deg": g["sd_rotation_worst_deg"], "target_sd_mm": g["sd_translation_worst_mm"]}}))
+                    later.append((rig, TO_GRID, s, cfg, base / f"rig{i}-to-grid-s{s}"))
+            for rig, mode, seed, res in tqdm(pool.map(rehearse, later), total=len(later), desc="to the grid's SD"):
+                results[(rig, mode, seed)] = res
+            jobs += later
         wall = time.perf_counter() - t0
     table, summary = summarise(results, seeds)
     print(table)

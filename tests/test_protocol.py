@@ -140,6 +140,56 @@ def test_dry_run_moves_nothing(tmp_path):
     assert "625 acquisitions in 125 orientations" in stdout and "min optimised" in stdout
 
 
+def _mount_10_config(tmp_path, midplane: str = ""):
+    """configs/sim.toml with the holder 10 mm and 10 deg off its CAD pose (and ``midplane`` lines in [midplane])."""
+    from mapcal.config import load_config
+
+    text = (ROOT / "configs" / "sim.toml").read_text()
+    text = text.replace("mount_error_mm = [2.0, 5.0]", "mount_error_mm = [10.0, 10.0]")
+    text = text.replace("mount_error_deg = [2.0, 5.0]", "mount_error_deg = [10.0, 10.0]")
+    assert text.count("[10.0, 10.0]") == 2
+    text = text.replace("[midplane]\n", "[midplane]\n" + midplane, 1)
+    path = tmp_path / f"mount10-{len(midplane)}.toml"
+    path.write_text(text)
+    return load_config(path)
+
+
+def test_a_holder_far_off_its_cad_pose_is_found_by_turning_the_probe(tmp_path):
+    """Seed 3 of a holder 10 mm / 10 deg off its CAD pose: the home search's scan (6 mm) sees no arrival (the element
+    in the beam's plane but its disc turned away); the probe turned 5 deg about the element's expected position
+    and scanned over 12 mm finds it, and the corrected pose has the element in the true midplane. With
+    ``find_tilts_deg = []`` and the home span the search fails as before, with the one-line reason."""
+    from mapcal.cli.rig import make_rig
+    from mapcal.protocol.acquire import Pipeline
+    from mapcal.protocol.loop import NoSignal, find_midplane, reference_pose
+
+    def search(config):
+        rig = make_rig(config, 3)
+        run = RunDirectory.create(tmp_path / f"run-{len(config.midplane.find_tilts_deg)}", config_toml="",
+                                  config_json=config.model_dump(mode="json"), plan_json={}, backend="sim+sim", seed=3,
+                                  truth=rig.truth)
+        pipeline = Pipeline(rig, config, run, threaded=False)
+        try:
+            return rig, find_midplane(rig, config, reference_pose(rig, config), pipeline)
+        finally:
+            pipeline.close()
+
+    rig, (record, pose, element) = search(_mount_10_config(tmp_path))
+    assert record["ok"] and [f["found"] for f in record["find"]] == [False] * (len(record["find"]) - 1) + [True]
+    assert len(record["find"]) >= 2 and record["find"][-1]["tilt_deg"] != [0.0, 0.0]
+    from mapcal.calibration.geometry import pose_to_transform_m
+
+    tcp_to_base_mm = pose_to_transform_m(pose)
+    tcp_to_base_mm[:3, 3] *= 1e3
+    image_to_base = tcp_to_base_mm @ np.asarray(rig.truth["image_to_tcp"])
+    true_image = np.linalg.inv(image_to_base) @ np.r_[rig.truth["element_in_base_mm"], 1.0]
+    # at the corrected pose the element is in the true midplane, where the search saw it (the range to within the
+    # water's speed-of-sound error: +-1 C is 0.2 %, 0.06 mm at 30 mm)
+    assert abs(true_image[2]) < 0.3 and abs(true_image[0] - element[0]) < 0.1 and abs(true_image[1] - element[1]) < 0.2
+    with pytest.raises(NoSignal, match="midplane search found no signal from the element"):
+        search(_mount_10_config(tmp_path, "find_tilts_deg = []\nfind_span_mm = 6.0\n"))
+
+
 def test_workspace_box_refuses_targets():
     box = BackendConfig(workspace_min_m=(0.2, -0.4, 0.1), workspace_max_m=(0.8, 0.4, 0.7))
     check_workspace(np.array([[0.5, 0.0, 0.3, 3.14, 0, 0]]), box)

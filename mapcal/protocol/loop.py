@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from mapcal.acoustics.midplane import midplane_search
 from mapcal.acoustics.segmentation import segment
@@ -57,18 +58,24 @@ def reference_pose(rig: Rig, config: Config) -> np.ndarray:
     return rig.arm.get_actual_tcp_pose()
 
 
-def _search_at(rig: Rig, config: Config, start: np.ndarray, pipeline: Pipeline) -> tuple[dict, np.ndarray, object]:
-    """One midplane search along the CAD image elevation axis from ``start`` (4x4, m); its samples are logged
-    beside the next motions (``pipeline``). Returns its record, the corrected pose (4x4, m) and the segmentation
-    there. InputError when no signal is found."""
+class NoSignal(InputError):
+    """A midplane scan that saw no arrival at any offset."""
+
+
+def _search_at(rig: Rig, config: Config, start: np.ndarray, pipeline: Pipeline, span_mm: float | None = None,
+               step_mm: float | None = None) -> tuple[dict, np.ndarray, object]:
+    """One midplane search along the CAD image elevation axis from ``start`` (4x4, m) (``span_mm`` / ``step_mm``:
+    the scan, default ``[midplane]``'s); its samples are logged beside the next motions (``pipeline``). Returns its
+    record, the corrected pose (4x4, m) and the segmentation there. NoSignal (an InputError) when no arrival is
+    seen anywhere in the scan."""
     cad = cad_image_to_tcp_mm(config)
     proto = config.protocol
     axis = start[:3, :3] @ cad[:3, 2]  # image elevation axis in Base
+    span_mm = config.midplane.span_mm if span_mm is None else span_mm
+    step_mm = config.midplane.step_mm if step_mm is None else step_mm
 
     def target(offset_mm: float) -> np.ndarray:
-        t = start.copy()
-        t[:3, 3] += axis * offset_mm * 1e-3
-        return t
+        return _along(start, axis, offset_mm)
 
     def acquire(offset_mm: float) -> float:
         rig.arm.move_l(transform_m_to_pose(target(offset_mm)), proto.linear_speed, proto.linear_acceleration)
@@ -77,7 +84,7 @@ def _search_at(rig: Rig, config: Config, start: np.ndarray, pipeline: Pipeline) 
         pipeline.beside(rig.recorder.log_midplane_sample, pipeline.arm_state(), offset_mm, amplitude, data, seg)
         return amplitude
 
-    result = midplane_search(acquire, config.midplane.span_mm, config.midplane.step_mm)
+    result = midplane_search(acquire, span_mm, step_mm)
     record = {
         "ok": bool(result.ok), "offset_mm": result.offset_mm, "sd_mm": result.sd_mm, "width_mm": result.width_mm,
         "offsets_mm": result.offsets_mm.tolist(), "amplitudes": result.amplitudes.tolist(),
@@ -85,14 +92,83 @@ def _search_at(rig: Rig, config: Config, start: np.ndarray, pipeline: Pipeline) 
         "start_tcp_pose": transform_m_to_pose(start).tolist(),
     }
     if not result.ok:
-        raise InputError(f"midplane search found no signal from the element ({result.message}); check that the "
-                         "element is in front of the linear array at the home pose")
+        raise NoSignal(f"midplane search found no signal from the element ({result.message}); check that the "
+                       "element is in front of the linear array at the home pose")
     corrected = target(result.offset_mm)
     rig.arm.move_l(transform_m_to_pose(corrected), proto.linear_speed, proto.linear_acceleration)
     _, seg = _measure(rig.receiver, config)
     if not seg.ok[0]:
         raise InputError("no arrival at the midplane pose; the element is out of the arrays' range")
     return record, corrected, seg
+
+
+def _along(pose: np.ndarray, axis: np.ndarray, offset_mm: float) -> np.ndarray:
+    """``pose`` (4x4, m) translated by ``offset_mm`` along the unit vector ``axis`` (Base)."""
+    out = pose.copy()
+    out[:3, 3] += axis * offset_mm * 1e-3
+    return out
+
+
+def find_tilts(config: Config) -> np.ndarray:
+    """(k, 2) probe tilts (deg; about the CAD image lateral, elevation axes) the first search tries after the home
+    orientation sees nothing, nearest first: every pair from {0, ±t} for t in ``midplane.find_tilts_deg`` but (0, 0)."""
+    steps = np.unique(np.r_[0.0, np.asarray(config.midplane.find_tilts_deg, float),
+                            -np.asarray(config.midplane.find_tilts_deg, float)])
+    pairs = np.array([(a, b) for a in steps for b in steps if a or b]).reshape(-1, 2)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0], np.hypot(pairs[:, 0], pairs[:, 1])))]
+
+
+def _tilted(pose: np.ndarray, config: Config, tilt_deg: np.ndarray) -> np.ndarray:
+    """``pose`` (4x4, m) turned by ``tilt_deg`` (about the CAD image lateral and elevation axes, deg) about the point
+    where the element is expected (``midplane.expected_element_image_mm`` in the CAD image): a pure rotation of
+    the probe about the element's expected position."""
+    cad = cad_image_to_tcp_mm(config)
+    rot = Rotation.from_rotvec(np.deg2rad(tilt_deg[0]) * cad[:3, 0] + np.deg2rad(tilt_deg[1]) * cad[:3, 2]).as_matrix()
+    pivot = apply(cad, np.asarray(config.midplane.expected_element_image_mm, float)) * 1e-3  # TCP frame, m
+    turn = np.eye(4)
+    turn[:3, :3] = rot
+    turn[:3, 3] = pivot - rot @ pivot
+    return pose @ turn
+
+
+def _first_search(rig: Rig, config: Config, start: np.ndarray, pipeline: Pipeline):
+    """The first midplane search, at ``start`` (4x4, m; home), widened when that scan sees nothing (a holder far off
+    its CAD pose: the element outside the thin elevational beam, or its disc turned away from the arrays): the scan
+    over ``midplane.find_span_mm`` at home, then at each of ``find_tilts`` (the probe turned about the element's
+    expected position), nearest first, until one sees the element. Returns _search_at's triple, the record listing
+    what was tried (``find``); NoSignal when none does."""
+    try:
+        record, corrected, seg = _search_at(rig, config, start, pipeline)
+        record["find"] = []
+        return record, corrected, seg
+    except NoSignal as first:
+        mp = config.midplane
+        if not mp.find_tilts_deg and mp.find_span_mm <= mp.span_mm:
+            raise
+        message = str(first)
+    tried = []
+    for tilt in np.r_[[[0.0, 0.0]], find_tilts(config)]:
+        pose = _tilted(start, config, tilt)
+        axis = pose[:3, :3] @ cad_image_to_tcp_mm(config)[:3, 2]
+        try:  # the scan's ends inside the workspace box, else the next tilt
+            check_workspace(np.array([transform_m_to_pose(_along(pose, axis, o * mp.find_span_mm))
+                                      for o in (-0.5, 0.5)]), config.backend)
+        except InputError as e:
+            tried.append({"tilt_deg": tilt.tolist(), "found": False, "skipped": str(e)})
+            continue
+        checked = list(rig.check(np.array([transform_m_to_pose(pose)]))) if rig.check is not None else []
+        if checked and not checked[0].ok:  # unreachable or in contact: the next tilt
+            tried.append({"tilt_deg": tilt.tolist(), "found": False, "skipped": checked[0].reason or "pose check"})
+            continue
+        try:
+            record, corrected, seg = _search_at(rig, config, pose, pipeline, mp.find_span_mm, mp.find_step_mm)
+        except NoSignal:
+            tried.append({"tilt_deg": tilt.tolist(), "found": False})
+            continue
+        record["find"] = tried + [{"tilt_deg": tilt.tolist(), "found": True}]
+        return record, corrected, seg
+    raise NoSignal(f"{message}; nor over {mp.find_span_mm:g} mm at {len(tried)} probe tilts up to "
+                   f"{max(mp.find_tilts_deg, default=0):g} deg (midplane.find_tilts_deg)")
 
 
 def _shift_lateral(pose: np.ndarray, config: Config, shift_mm: float) -> np.ndarray:
@@ -111,7 +187,7 @@ def find_midplane(rig: Rig, config: Config, start_pose: np.ndarray,
     there (lateral, range, 0) in mm. ``midplane.extra_lateral_mm`` adds searches at those lateral offsets, whose
     midplane rows join the observations (beyond the paper, which needs one). InputError on no signal.
     ``pipeline``: where the samples are logged."""
-    record, corrected, seg = _search_at(rig, config, pose_to_transform_m(start_pose), pipeline)
+    record, corrected, seg = _first_search(rig, config, pose_to_transform_m(start_pose), pipeline)
     record["lateral_shift_mm"] = 0.0
     if config.probe.biplane:
         shift = float(seg.lateral_mm[0]) - float(config.probe.convex.centre_mm[0])
@@ -120,8 +196,12 @@ def find_midplane(rig: Rig, config: Config, start_pose: np.ndarray,
         rig.arm.move_l(transform_m_to_pose(corrected), config.protocol.linear_speed,
                        config.protocol.linear_acceleration)
         _, seg = _measure(rig.receiver, config)
-        if not seg.ok[0]:
-            raise InputError("no arrival after centring the element on the second array's plane")
+        if not seg.ok[0]:  # the CAD lateral axis leaves the true image plane (a tilted holder): search again there
+            try:
+                again, corrected, seg = _search_at(rig, config, corrected, pipeline)
+            except NoSignal:
+                raise InputError("no arrival after centring the element on the second array's plane") from None
+            record["recentred"] = {k: again[k] for k in ("offset_mm", "sd_mm", "offsets_mm", "amplitudes")}
     element_image = np.array([seg.lateral_mm[0], seg.range_mm[0], 0.0])
     record["corrected_tcp_pose"] = transform_m_to_pose(corrected).tolist()
     record["element_image_mm"] = element_image.tolist()
