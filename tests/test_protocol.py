@@ -154,27 +154,41 @@ def _mount_10_config(tmp_path, midplane: str = ""):
     return load_config(path)
 
 
+def _find_midplane(tmp_path, config, seed: int):
+    """The rig of ``seed`` and find_midplane's (record, reference pose, element image position) from home."""
+    from mapcal.cli.rig import make_rig
+    from mapcal.protocol.acquire import Pipeline
+    from mapcal.protocol.loop import find_midplane, reference_pose
+
+    rig = make_rig(config, seed)
+    run = RunDirectory.create(tmp_path / f"run-{seed}-{len(config.midplane.find_tilts_deg)}", config_toml="",
+                              config_json=config.model_dump(mode="json"), plan_json={}, backend="sim+sim", seed=seed,
+                              truth=rig.truth)
+    pipeline = Pipeline(rig, config, run, threaded=False)
+    try:
+        return rig, find_midplane(rig, config, reference_pose(rig, config), pipeline)
+    finally:
+        pipeline.close()
+
+
+def test_an_extra_midplane_search_that_sees_nothing_is_recorded_and_skipped(tmp_path):
+    """Seed 7 of the holder 10 mm / 10 deg off: the extra search at one lateral offset sees no arrival; it is
+    recorded (ok false, its scan kept, no pose) and gives no midplane row, and the run goes on with the others."""
+    _, (record, _, _) = _find_midplane(tmp_path, _mount_10_config(tmp_path), 7)
+    ok = [e["ok"] for e in record["extra"]]
+    assert len(ok) == 2 and ok.count(False) == 1 and len(record["rows"]) == 1 + ok.count(True)
+    missed = record["extra"][ok.index(False)]
+    assert missed["tcp_pose"] is None and len(missed["offsets_mm"]) == len(missed["amplitudes"]) >= 13
+
+
 def test_a_holder_far_off_its_cad_pose_is_found_by_turning_the_probe(tmp_path):
     """Seed 3 of a holder 10 mm / 10 deg off its CAD pose: the home search's scan (6 mm) sees no arrival (the element
     in the beam's plane but its disc turned away); the probe turned 5 deg about the element's expected position
     and scanned over 12 mm finds it, and the corrected pose has the element in the true midplane. With
     ``find_tilts_deg = []`` and the home span the search fails as before, with the one-line reason."""
-    from mapcal.cli.rig import make_rig
-    from mapcal.protocol.acquire import Pipeline
-    from mapcal.protocol.loop import NoSignal, find_midplane, reference_pose
+    from mapcal.protocol.loop import NoSignal
 
-    def search(config):
-        rig = make_rig(config, 3)
-        run = RunDirectory.create(tmp_path / f"run-{len(config.midplane.find_tilts_deg)}", config_toml="",
-                                  config_json=config.model_dump(mode="json"), plan_json={}, backend="sim+sim", seed=3,
-                                  truth=rig.truth)
-        pipeline = Pipeline(rig, config, run, threaded=False)
-        try:
-            return rig, find_midplane(rig, config, reference_pose(rig, config), pipeline)
-        finally:
-            pipeline.close()
-
-    rig, (record, pose, element) = search(_mount_10_config(tmp_path))
+    rig, (record, pose, element) = _find_midplane(tmp_path, _mount_10_config(tmp_path), 3)
     assert record["ok"] and [f["found"] for f in record["find"]] == [False] * (len(record["find"]) - 1) + [True]
     assert len(record["find"]) >= 2 and record["find"][-1]["tilt_deg"] != [0.0, 0.0]
     from mapcal.calibration.geometry import pose_to_transform_m
@@ -187,7 +201,7 @@ def test_a_holder_far_off_its_cad_pose_is_found_by_turning_the_probe(tmp_path):
     # water's speed-of-sound error: +-1 C is 0.2 %, 0.06 mm at 30 mm)
     assert abs(true_image[2]) < 0.3 and abs(true_image[0] - element[0]) < 0.1 and abs(true_image[1] - element[1]) < 0.2
     with pytest.raises(NoSignal, match="midplane search found no signal from the element"):
-        search(_mount_10_config(tmp_path, "find_tilts_deg = []\nfind_span_mm = 6.0\n"))
+        _find_midplane(tmp_path, _mount_10_config(tmp_path, "find_tilts_deg = []\nfind_span_mm = 6.0\n"), 3)
 
 
 def test_workspace_box_refuses_targets():

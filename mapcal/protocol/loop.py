@@ -92,8 +92,10 @@ def _search_at(rig: Rig, config: Config, start: np.ndarray, pipeline: Pipeline, 
         "start_tcp_pose": transform_m_to_pose(start).tolist(),
     }
     if not result.ok:
-        raise NoSignal(f"midplane search found no signal from the element ({result.message}); check that the "
-                       "element is in front of the linear array at the home pose")
+        error = NoSignal(f"midplane search found no signal from the element ({result.message}); check that the "
+                         "element is in front of the linear array at the home pose")
+        error.record = record
+        raise error
     corrected = target(result.offset_mm)
     rig.arm.move_l(transform_m_to_pose(corrected), proto.linear_speed, proto.linear_acceleration)
     _, seg = _measure(rig.receiver, config)
@@ -207,8 +209,12 @@ def find_midplane(rig: Rig, config: Config, start_pose: np.ndarray,
     record["element_image_mm"] = element_image.tolist()
     rows = [_midplane_row(rig, seg)]
     extra = []
-    for offset in config.midplane.extra_lateral_mm:
-        rec, pose, seg = _search_at(rig, config, _shift_lateral(corrected, config, -offset), pipeline)
+    for offset in config.midplane.extra_lateral_mm:  # one that sees nothing (a holder far off) is recorded, no row
+        try:
+            rec, pose, seg = _search_at(rig, config, _shift_lateral(corrected, config, -offset), pipeline)
+        except NoSignal as e:
+            extra.append({**e.record, "tcp_pose": None})
+            continue
         extra.append({**rec, "tcp_pose": transform_m_to_pose(pose).tolist()})
         rows.append(_midplane_row(rig, seg))
     record["extra"] = extra
