@@ -8,11 +8,13 @@ one would have drawn.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
 from mapcal.acoustics.midplane import midplane_search
 from mapcal.acoustics.segmentation import segment
@@ -133,12 +135,13 @@ def _tilted(pose: np.ndarray, config: Config, tilt_deg: np.ndarray) -> np.ndarra
     return pose @ turn
 
 
-def _first_search(rig: Rig, config: Config, start: np.ndarray, pipeline: Pipeline):
+def _first_search(rig: Rig, config: Config, start: np.ndarray, pipeline: Pipeline, progress: bool = True):
     """The first midplane search, at ``start`` (4x4, m; home), widened when that scan sees nothing (a holder far off
     its CAD pose: the element outside the thin elevational beam, or its disc turned away from the arrays): the scan
     over ``midplane.find_span_mm`` at home, then at each of ``find_tilts`` (the probe turned about the element's
-    expected position), nearest first, until one sees the element. Returns _search_at's triple, the record listing
-    what was tried (``find``); NoSignal when none does."""
+    expected position), nearest first, until one sees the element (a progress bar on stderr unless not
+    ``progress``). Returns _search_at's triple, the record listing what was tried (``find``); NoSignal when none
+    does."""
     try:
         record, corrected, seg = _search_at(rig, config, start, pipeline)
         record["find"] = []
@@ -149,7 +152,11 @@ def _first_search(rig: Rig, config: Config, start: np.ndarray, pipeline: Pipelin
             raise
         message = str(first)
     tried = []
-    for tilt in np.r_[[[0.0, 0.0]], find_tilts(config)]:
+    candidates = np.r_[[[0.0, 0.0]], find_tilts(config)]
+    bar = tqdm(candidates, desc="no arrival at home: finding the element", unit="tilt", disable=not progress,
+               file=sys.stderr, dynamic_ncols=True)
+    for tilt in bar:
+        bar.set_postfix(tilt_deg=f"{tilt[0]:+g},{tilt[1]:+g}", refresh=False)
         pose = _tilted(start, config, tilt)
         axis = pose[:3, :3] @ cad_image_to_tcp_mm(config)[:3, 2]
         try:  # the scan's ends inside the workspace box, else the next tilt
@@ -168,7 +175,9 @@ def _first_search(rig: Rig, config: Config, start: np.ndarray, pipeline: Pipelin
             tried.append({"tilt_deg": tilt.tolist(), "found": False})
             continue
         record["find"] = tried + [{"tilt_deg": tilt.tolist(), "found": True}]
+        bar.close()
         return record, corrected, seg
+    bar.close()
     raise NoSignal(f"{message}; nor over {mp.find_span_mm:g} mm at {len(tried)} probe tilts up to "
                    f"{max(mp.find_tilts_deg, default=0):g} deg (midplane.find_tilts_deg)")
 
@@ -180,8 +189,8 @@ def _shift_lateral(pose: np.ndarray, config: Config, shift_mm: float) -> np.ndar
     return out
 
 
-def find_midplane(rig: Rig, config: Config, start_pose: np.ndarray,
-                  pipeline: Pipeline) -> tuple[dict, np.ndarray, np.ndarray]:
+def find_midplane(rig: Rig, config: Config, start_pose: np.ndarray, pipeline: Pipeline,
+                  progress: bool = True) -> tuple[dict, np.ndarray, np.ndarray]:
     """The midplane search at ``start_pose`` (m, rotvec); for a bi-plane probe the element is then centred
     laterally on the second array's plane (it sees the element only near there) by a pure translation.
 
@@ -189,7 +198,7 @@ def find_midplane(rig: Rig, config: Config, start_pose: np.ndarray,
     there (lateral, range, 0) in mm. ``midplane.extra_lateral_mm`` adds searches at those lateral offsets, whose
     midplane rows join the observations (beyond the paper, which needs one). InputError on no signal.
     ``pipeline``: where the samples are logged."""
-    record, corrected, seg = _first_search(rig, config, pose_to_transform_m(start_pose), pipeline)
+    record, corrected, seg = _first_search(rig, config, pose_to_transform_m(start_pose), pipeline, progress)
     record["lateral_shift_mm"] = 0.0
     if config.probe.biplane:
         shift = float(seg.lateral_mm[0]) - float(config.probe.convex.centre_mm[0])
@@ -264,7 +273,7 @@ def execute(config: Config, run: RunDirectory, rig: Rig, *, progress: bool = Tru
             midplane = run.read_json("midplane.json")
         else:
             start = reference_pose(rig, config)
-            midplane, corrected, element = find_midplane(rig, config, start, pipeline)
+            midplane, corrected, element = find_midplane(rig, config, start, pipeline, progress)
             pipeline.drain()  # the searches' samples logged
             run.write_json("midplane.json", midplane)
         plan_doc = run.read_json("plan.json") if (run.path / "plan.json").exists() else None
