@@ -184,9 +184,7 @@ def _first_search(rig: Rig, config: Config, start: np.ndarray, pipeline: Pipelin
 
 def _shift_lateral(pose: np.ndarray, config: Config, shift_mm: float) -> np.ndarray:
     """``pose`` (4x4, m) translated by ``shift_mm`` along the CAD image lateral axis (a pure translation)."""
-    out = pose.copy()
-    out[:3, 3] += pose[:3, :3] @ cad_image_to_tcp_mm(config)[:3, 0] * shift_mm * 1e-3
-    return out
+    return _along(pose, pose[:3, :3] @ cad_image_to_tcp_mm(config)[:3, 0], shift_mm)
 
 
 def find_midplane(rig: Rig, config: Config, start_pose: np.ndarray, pipeline: Pipeline,
