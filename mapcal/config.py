@@ -82,6 +82,12 @@ class NoiseModel(Section):
                                      "covariance includes what it causes where the table has the joint readings")
     kinematic_dh_sd_rad: float = Field(0.0, ge=0, le=0.01, description="the same for the DH angles (the joint zero "
                                        "offsets and the twists alpha)")
+    biplane_roll_sd_deg: float = Field(0.0, ge=0, le=5, description="prior SD of an unknown common rotation of every "
+                                       "bi-plane (3-D) position about the image lateral axis: the second array's "
+                                       "placement in the probe head (a roll of the convex array about its centre by d "
+                                       "turns the positions by 1.2-1.6 d over 15-55 mm depth, a shift t of it along "
+                                       "elevation by 0.7-0.9 t / depth; docs/estimators.md \"The probe's "
+                                       "second array\"); X's covariance includes what it causes")
 
 
 Nuisance = Literal["auto", "estimate", "fixed"]

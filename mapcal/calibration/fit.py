@@ -243,6 +243,9 @@ def fit_joint_nuisance(
     if noise.range_offset_sd_mm > 0 and 0 not in nuisance:  # an unknown system delay: the common offset
         cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, nuisance_jacobian(ms, x, c)[..., 0],
                                                    noise.range_offset_sd_mm)
+    if noise.biplane_roll_sd_deg > 0:  # the second array's placement: one unknown roll of every 3-D row
+        cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, biplane_roll_derivative(ms, x, c),
+                                                   np.deg2rad(noise.biplane_roll_sd_deg))
     if has_kinematics(obs, noise):  # the arm's DH residual: the same unknown error at every pose
         derivative, sd = kinematic_derivative(obs, ms, x, c, noise)
         cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, derivative, sd)
@@ -301,6 +304,18 @@ def range_scale_derivative(ms: MeasurementSet, x, c) -> np.ndarray:
     dr_ds = np.zeros_like(ms.weight)
     dr_ds[:, 1] = -ms.weight[:, 1] * model
     return dr_ds
+
+
+def biplane_roll_derivative(ms: MeasurementSet, x, c) -> np.ndarray:
+    """(n, 3) d(whitened residual)/dε for one unknown rotation ε (rad) of every bi-plane row's measured (axial,
+    elevation) about the image lateral axis: measured (y, z) → (y − ε z, z + ε y), so the residual (model minus
+    measurement) moves by w·(z, −y) (the model's y, z); 0 on the linear-array and midplane rows."""
+    p, _ = predict(ms, x, c)
+    threed = ~ms.uses_range
+    d = np.zeros_like(ms.weight)
+    d[threed, 1] = ms.weight[threed, 1] * p[threed, 2]
+    d[threed, 2] = -ms.weight[threed, 2] * p[threed, 1]
+    return d
 
 
 def unwhitened_residuals(obs: Observations, noise: NoiseModel, x, c, nuisance=None) -> np.ndarray:

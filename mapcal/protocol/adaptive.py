@@ -76,7 +76,10 @@ def fit_estimate(obs: Observations, cfg: CalibrationConfig, start=None) -> Estim
             ge = screen(obs, cfg, x0, c0)
             x0, c0, rows = ge.x, ge.c, obs.subset(ge.inlier)
             check_observations(rows, cfg)
-        x, c, cov, chi2 = fit_joint(rows, cfg.noise, x0, c0, robust_loss=cfg.robust_loss, robust_scale=cfg.robust_scale)
+        # the SD the next groups can reduce: without the second array's placement (as without the arm's kinematic
+        # term: the online rows have no joint readings)
+        online = cfg.noise.model_copy(update={"biplane_roll_sd_deg": 0.0})
+        x, c, cov, chi2 = fit_joint(rows, online, x0, c0, robust_loss=cfg.robust_loss, robust_scale=cfg.robust_scale)
     except (InputError, np.linalg.LinAlgError):
         return None
     sd = predicted_sd(cov)
