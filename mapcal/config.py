@@ -115,6 +115,9 @@ class CalibrationConfig(Section):
     noise: NoiseModel = NoiseModel()
     nuisance: NuisanceConfig = NuisanceConfig()
     robust_loss: Literal["linear", "soft_l1", "huber", "cauchy"] = "linear"
+    group_inflation: bool = Field(True, description="ml: inflate X's covariance wherever the residuals scatter more "
+                                  "between pose groups than independent rows predict (an error the acquisitions of "
+                                  "one probe orientation share; docs/estimators.md \"Errors a pose group shares\")")
     robust_scale: float = Field(3.0, gt=0, le=100, description="residual (in sigmas) where the robust loss bends")
     pure_translation_tol_deg: float = Field(0.1, gt=0, le=5)
     holdout_fraction: float = Field(0.5, gt=0, lt=1, description="share of pose groups held out for evaluation")

@@ -68,10 +68,14 @@ def test_bxp_best_spread_point_is_within_3_sd_of_the_truth(rehearsal):
 def test_ml_on_the_default_rehearsal_is_unchanged_and_not_refused(rehearsal):
     obs, truth = rehearsal
     before = truth["ml_before"]
-    plain = calibrate(obs, CFG.model_copy(update={"reject_outliers": False}), "ml")  # without the gross-error screen
+    # without the gross-error screen, and without the pose-group inflation (which the stored result predates)
+    plain = calibrate(obs, CFG.model_copy(update={"reject_outliers": False, "group_inflation": False}), "ml")
     sd = np.sqrt(np.diag(plain.covariance))
     assert np.all(np.abs(x_error(plain.image_to_tcp, np.array(before["image_to_tcp"]))) <= sd)
     assert np.allclose(np.degrees(sd[:3]), before["sd_rotation_deg"], rtol=0.05)
+    inflated = calibrate(obs, CFG.model_copy(update={"reject_outliers": False}), "ml")
+    np.testing.assert_array_equal(inflated.image_to_tcp, plain.image_to_tcp)  # the estimate is the same
+    assert np.all(np.linalg.eigvalsh(inflated.covariance - plain.covariance) >= -1e-12 * np.abs(plain.covariance).max())
     result = calibrate(obs, CFG, "ml")  # the screen drops a few 0.2-0.4 mm tail rows: X moves by less than its SD
     assert len(result.excluded) <= 0.03 * len(obs)
     assert np.all(np.abs(x_error(result.image_to_tcp, plain.image_to_tcp)) <= sd)

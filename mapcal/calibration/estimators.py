@@ -101,6 +101,7 @@ def joint_ml(obs: Observations, cfg: CalibrationConfig) -> CalibrationResult:
                      f"alpha {cfg.outlier_alpha:g} in the data's robust scatter)")
     free, why = choose_nuisances(rows, cfg, x0, c0)
     fit = fit_joint_nuisance(rows, cfg.noise, x0, c0, nuisance=free, robust_loss=cfg.robust_loss,
+                             group_inflation=cfg.group_inflation,
                              robust_scale=cfg.robust_scale)
     x, c, chi2 = fit.x, fit.c, fit.chi2
     notes.append(f"reduced chi-square {chi2:.3f} (1 when the noise model is right); covariance scaled by it")

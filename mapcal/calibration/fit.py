@@ -149,6 +149,7 @@ def fit_joint_nuisance(
     robust_scale: float = 3.0,
     fix_x: bool = False,
     max_iterations: int = 100,
+    group_inflation: bool = False,
 ) -> JointFit:
     """Levenberg-Marquardt on the whitened measurement model (model.py), from the given start (nuisances from 0).
 
@@ -158,8 +159,10 @@ def fit_joint_nuisance(
     offset of the ranges and axial positions does to the fit (consider parameters: :func:`consider_covariance`).
     ``robust_loss`` reweights residuals (IRLS) beyond ``robust_scale`` sigmas; the covariance is then the
     M-estimator sandwich with the weights the fit converged to (an outlier counts as much as its weight) and the
-    chi-square is weighted by them. ``fix_x`` fits only c (and the nuisances). A direction the data leave free gets
-    a huge variance (observability.inverse_information), which the estimators' observability gate refuses.
+    chi-square is weighted by them. ``fix_x`` fits only c (and the nuisances). ``group_inflation``: the noise part
+    of the covariance is inflated wherever the residuals scatter more between pose groups than the rows'
+    independence predicts (:func:`group_inflation_covariance`). A direction the data leave free gets a huge
+    variance (observability.inverse_information), which the estimators' observability gate refuses.
     """
     ms = MeasurementSet.from_observations(obs, noise)
     nuisance = tuple(sorted(nuisance))
@@ -238,6 +241,9 @@ def fit_joint_nuisance(
     else:  # M-estimator sandwich: H^-1 (sum (w r)^2 J^T J) H^-1, H = J^T W J; outliers count by their weight
         meat = (j * ((w * res.ravel()) ** 2)[:, None]).T @ j
         cov[np.ix_(at, at)] = h_inv @ meat @ h_inv * n_used / max(n_used - j.shape[1], 1)
+    if group_inflation:
+        groups = np.where(obs.midplane, -1, obs.pose)
+        cov[np.ix_(at, at)] += group_inflation_covariance(j, w * res.ravel(), h_inv, groups, cov[np.ix_(at, at)])
     if noise.range_scale_sd > 0 and 2 not in nuisance:
         cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, range_scale_derivative(ms, x, c), noise.range_scale_sd)
     if noise.range_offset_sd_mm > 0 and 0 not in nuisance:  # an unknown system delay: the common offset
@@ -250,6 +256,26 @@ def fit_joint_nuisance(
         derivative, sd = kinematic_derivative(obs, ms, x, c, noise)
         cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, derivative, sd)
     return JointFit(x, c, nu, cov, chi2)
+
+
+def group_inflation_covariance(jac: np.ndarray, wres: np.ndarray, h_inv: np.ndarray, groups: np.ndarray,
+                               cov_noise: np.ndarray, min_groups: int = 5) -> np.ndarray:
+    """(k, k) positive semi-definite addition to the noise covariance ``cov_noise`` (k, k): the part of the
+    cluster-robust covariance by pose group, H⁻¹ (Σ_g s_g s_gᵀ) H⁻¹ · G/(G−1) with s_g = Σ_{rows of g} Jᵀ w r, that
+    exceeds ``cov_noise`` (its positive eigen-directions). An error the acquisitions of one pose group share (one
+    probe orientation: a localisation bias that depends on how the element faces the arrays) averages over groups,
+    not rows; the independent-row covariance then is too small in the directions it pulls, and this adds what the
+    residuals show. jac (3n, k) whitened Jacobian, wres (3n,) weighted whitened residuals, groups (n,) a label per
+    row (the midplane rows one group). Zero with fewer than ``min_groups`` groups (the estimate would be noise)."""
+    label, inverse = np.unique(groups, return_inverse=True)
+    if label.size < min_groups:
+        return np.zeros_like(cov_noise)
+    k = jac.shape[1]
+    scores = np.zeros((label.size, k))
+    np.add.at(scores, np.repeat(inverse, 3), jac * wres[:, None])
+    cluster = h_inv @ (scores.T @ scores) @ h_inv * label.size / (label.size - 1)
+    value, vector = np.linalg.eigh(cluster - cov_noise)
+    return (vector * np.maximum(value, 0.0)) @ vector.T
 
 
 def has_kinematics(obs: Observations, noise: NoiseModel) -> bool:
