@@ -259,14 +259,16 @@ def fit_joint_nuisance(
 
 
 def group_inflation_covariance(jac: np.ndarray, wres: np.ndarray, h_inv: np.ndarray, groups: np.ndarray,
-                               cov_noise: np.ndarray, min_groups: int = 5) -> np.ndarray:
+                               cov_noise: np.ndarray, min_groups: int = 20) -> np.ndarray:
     """(k, k) positive semi-definite addition to the noise covariance ``cov_noise`` (k, k): the part of the
     cluster-robust covariance by pose group, H⁻¹ (Σ_g s_g s_gᵀ) H⁻¹ · G/(G−1) with s_g = Σ_{rows of g} Jᵀ w r, that
     exceeds ``cov_noise`` (its positive eigen-directions). An error the acquisitions of one pose group share (one
     probe orientation: a localisation bias that depends on how the element faces the arrays) averages over groups,
     not rows; the independent-row covariance then is too small in the directions it pulls, and this adds what the
     residuals show. jac (3n, k) whitened Jacobian, wres (3n,) weighted whitened residuals, groups (n,) a label per
-    row (the midplane rows one group). Zero with fewer than ``min_groups`` groups (the estimate would be noise)."""
+    row (the midplane rows one group). Zero with fewer than ``min_groups`` groups: a cluster-robust estimate from a
+    few groups is noise (a 32-acquisition grid of 8 orientations had a poorly informed rotation's SD inflated from
+    0.3° to 1.3°, past the observability gate)."""
     label, inverse = np.unique(groups, return_inverse=True)
     if label.size < min_groups:
         return np.zeros_like(cov_noise)
