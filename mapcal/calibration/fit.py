@@ -267,8 +267,8 @@ def group_inflation_covariance(jac: np.ndarray, wres: np.ndarray, h_inv: np.ndar
     not rows; the independent-row covariance then is too small in the directions it pulls, and this adds what the
     residuals show. jac (3n, k) whitened Jacobian, wres (3n,) weighted whitened residuals, groups (n,) a label per
     row (the midplane rows one group). Zero with fewer than ``min_groups`` groups: a cluster-robust estimate from a
-    few groups is noise (a 32-acquisition grid of 8 orientations had a poorly informed rotation's SD inflated from
-    0.3° to 1.3°, past the observability gate)."""
+    few groups is noise (a 32-acquisition grid of 8 orientations and its midplane row, 9 groups: the worst rotation
+    SD inflated from 0.95° to 1.33°, past the 1° observability gate)."""
     label, inverse = np.unique(groups, return_inverse=True)
     if label.size < min_groups:
         return np.zeros_like(cov_noise)
