@@ -41,6 +41,21 @@ def pytest_collection_modifyitems(items) -> None:
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
+def inside_95(tables, cfg, truth_x) -> tuple[float, list[float]]:
+    """The share of ``tables`` (Observations) whose ml X has the truth ``truth_x`` (4, 4) inside the reported 95 %
+    ellipsoid (d² <= the χ²(6) 0.95 quantile) under the calibration settings ``cfg``, and each table's d²."""
+    from scipy.stats import chi2  # noqa: PLC0415
+
+    from mapcal.calibration.estimators import calibrate  # noqa: PLC0415
+    from mapcal.calibration.metrics import mahalanobis_d2  # noqa: PLC0415
+
+    d2 = []
+    for obs in tables:
+        r = calibrate(obs, cfg, "ml")
+        d2.append(mahalanobis_d2(r.image_to_tcp, truth_x, r.covariance))
+    return sum(v <= chi2.ppf(0.95, 6) for v in d2) / len(d2), d2
+
+
 def run_cli(*args, cwd=ROOT, env=None, timeout=600) -> tuple[int, str, str]:
     """Run ``python -m mapcal.cli ARGS`` to the end; (exit status, stdout, stderr)."""
     proc = subprocess.run([sys.executable, "-m", "mapcal.cli", *map(str, args)], capture_output=True, text=True,

@@ -10,18 +10,16 @@ import dataclasses
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from scipy.stats import chi2
 
+from conftest import inside_95
 from mapcal.calibration.estimators import calibrate
 from mapcal.calibration.geometry import make_transform
-from mapcal.calibration.metrics import mahalanobis_d2
 from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm, simulate
 from mapcal.config import CalibrationConfig, NoiseModel
 
 SD_DEG = 0.2  # large beside the noise's share of X's rotation SD (~0.05 deg here): the roll dominates
 NOISE = NoiseModel(lateral_mm=0.05, axial_mm=0.05, elevation_mm=0.05, range_mm=0.05, midplane_mm=0.05)
 X_TRUE = make_transform(Rotation.from_rotvec([-1.2092] * 3).as_matrix(), [10.0, 0.0, 220.0])
-LIMIT = chi2.ppf(0.95, 6)
 
 
 def _config(sd_deg: float) -> CalibrationConfig:
@@ -41,19 +39,13 @@ def _table(seed: int):
     return dataclasses.replace(obs, image_mm=image)
 
 
-def _d2(obs, cfg: CalibrationConfig) -> float:
-    r = calibrate(obs, cfg, "ml")
-    return mahalanobis_d2(r.image_to_tcp, X_TRUE, r.covariance)
-
-
 def test_the_roll_term_makes_the_reported_ellipsoid_cover_the_true_x():
     tables = [_table(seed) for seed in range(40)]
-    with_term = np.array([_d2(obs, _config(SD_DEG)) for obs in tables])
-    without = np.array([_d2(obs, _config(0.0)) for obs in tables])
-    inside, inside_without = np.mean(with_term <= LIMIT), np.mean(without <= LIMIT)
+    inside, with_term = inside_95(tables, _config(SD_DEG), X_TRUE)
+    inside_without, without = inside_95(tables, _config(0.0), X_TRUE)
     print(f"\ninside the 95 % ellipsoid over 40 roll draws: {inside:.0%} with the term, {inside_without:.0%} without")
-    assert 0.85 <= inside <= 1.0, with_term  # measured 88 % (35/40)
-    assert inside_without <= 0.6, without  # measured 40 %: the noise-only covariance misses the common roll
+    assert 0.85 <= inside <= 1.0, with_term  # measured 92 % (37/40; 88 % before the pose-group inflation)
+    assert inside_without <= 0.6, without  # measured 42 % (40 % before the inflation): the noise-only covariance misses the common roll
 
 
 def test_the_term_adds_variance_to_the_rotation_about_the_lateral_axis_only_where_there_are_3d_rows():

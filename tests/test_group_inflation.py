@@ -9,17 +9,15 @@ import dataclasses
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from scipy.stats import chi2
 
+from conftest import inside_95
 from mapcal.calibration.estimators import calibrate
 from mapcal.calibration.geometry import make_transform
-from mapcal.calibration.metrics import mahalanobis_d2
 from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm, simulate
 from mapcal.config import CalibrationConfig, NoiseModel
 
 NOISE = NoiseModel(lateral_mm=0.05, axial_mm=0.05, elevation_mm=0.05, range_mm=0.05, midplane_mm=0.05)
 X_TRUE = make_transform(Rotation.from_rotvec([-1.2092] * 3).as_matrix(), [10.0, 0.0, 220.0])
-LIMIT = chi2.ppf(0.95, 6)
 SHARED_MM = 0.1  # SD per axis of the bias the acquisitions of one pose group share (twice the rows' own noise)
 
 
@@ -35,16 +33,10 @@ def _table(seed: int, shared_mm: float):
     return dataclasses.replace(obs, image_mm=obs.image_mm + bias[obs.pose])
 
 
-def _d2(obs, cfg: CalibrationConfig) -> tuple[float, np.ndarray]:
-    r = calibrate(obs, cfg, "ml")
-    return mahalanobis_d2(r.image_to_tcp, X_TRUE, r.covariance), r.covariance
-
-
 def test_a_bias_shared_by_each_pose_group_is_covered_with_the_inflation():
     tables = [_table(seed, SHARED_MM) for seed in range(40)]
-    with_it = np.array([_d2(obs, _config(True))[0] for obs in tables])
-    without = np.array([_d2(obs, _config(False))[0] for obs in tables])
-    inside, inside_without = np.mean(with_it <= LIMIT), np.mean(without <= LIMIT)
+    inside, with_it = inside_95(tables, _config(True), X_TRUE)
+    inside_without, without = inside_95(tables, _config(False), X_TRUE)
     print(f"\ninside the 95 % ellipsoid over 40 tables: {inside:.0%} with the inflation, {inside_without:.0%} without")
     assert 0.85 <= inside <= 1.0, with_it
     assert inside_without <= 0.6, without

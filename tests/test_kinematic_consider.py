@@ -7,13 +7,12 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from scipy.stats import chi2
 
 from envs.arm.dh import perturbed_dh
+from conftest import inside_95
 from mapcal.calibration.estimators import calibrate
 from mapcal.calibration.fit import fit_joint
 from mapcal.calibration.geometry import make_transform
-from mapcal.calibration.metrics import mahalanobis_d2
 from mapcal.calibration.observations import Observations
 from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm, simulate
 from mapcal.config import CalibrationConfig, NoiseModel
@@ -22,7 +21,6 @@ from mapcal.kinematics import UR5, fk_dh, fk_dh_perturbed
 SD = 1e-4  # the sim.toml prior: 0.1 mm, 0.1 mrad
 NOISE = NoiseModel(lateral_mm=0.05, axial_mm=0.05, elevation_mm=0.05, range_mm=0.05, midplane_mm=0.05)
 X_TRUE = make_transform(Rotation.from_rotvec([-1.2092] * 3).as_matrix(), [10.0, 0.0, 220.0])
-LIMIT = chi2.ppf(0.95, 6)
 
 
 def _config(sd: float) -> CalibrationConfig:
@@ -39,19 +37,13 @@ def _table(seed: int) -> Observations:
     return obs
 
 
-def _d2(obs: Observations, cfg: CalibrationConfig) -> float:
-    r = calibrate(obs, cfg, "ml")
-    return mahalanobis_d2(r.image_to_tcp, X_TRUE, r.covariance)
-
-
 def test_the_kinematic_term_makes_the_reported_ellipsoid_cover_the_true_x():
     tables = [_table(seed) for seed in range(40)]
-    with_term = np.array([_d2(obs, _config(SD)) for obs in tables])
-    without = np.array([_d2(obs, _config(0.0)) for obs in tables])
-    inside, inside_without = np.mean(with_term <= LIMIT), np.mean(without <= LIMIT)
+    inside, with_term = inside_95(tables, _config(SD), X_TRUE)
+    inside_without, without = inside_95(tables, _config(0.0), X_TRUE)
     print(f"\ninside the 95 % ellipsoid over 40 DH draws: {inside:.0%} with the term, {inside_without:.0%} without")
-    assert 0.85 <= inside <= 1.0, with_term  # measured 95 % (38/40)
-    assert inside_without <= 0.6, without  # measured 38 %: the noise-only covariance misses the arm's error
+    assert 0.85 <= inside <= 1.0, with_term  # measured 100 % (40/40; 95 %, 38/40, before the pose-group inflation)
+    assert inside_without <= 0.6, without  # measured 48 % (38 % before the inflation): the noise-only covariance misses the arm's error
 
 
 def test_the_term_vanishes_with_a_zero_prior_or_without_joint_readings():
