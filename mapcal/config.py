@@ -82,6 +82,10 @@ class NoiseModel(Section):
                                      "covariance includes what it causes where the table has the joint readings")
     kinematic_dh_sd_rad: float = Field(0.0, ge=0, le=0.01, description="the same for the DH angles (the joint zero "
                                        "offsets and the twists alpha)")
+    channel_delay_sd_mm: float = Field(0.003, ge=0, le=1, description="SD of each receive channel's own delay, as "
+                                       "a path length (1.48 um per ns; a scanner's channels match to 1-2 ns): the "
+                                       "wavefront offsets' floor, the same pattern in every acquisition "
+                                       "(docs/estimators.md \"Nuisance parameters\")")
     biplane_roll_sd_deg: float = Field(0.0, ge=0, le=5, description="prior SD of an unknown common rotation of every "
                                        "bi-plane (3-D) position about the image lateral axis: the second array's "
                                        "placement in the probe head (a roll of the convex array about its centre by d "
@@ -101,9 +105,11 @@ class NuisanceConfig(Section):
     always estimated; ``fixed``: never. The calibration file records each one's value, SD, and why."""
 
     range_offset: Nuisance = Field("auto", description="range offsets (mm): one common to every range and axial "
-                                   "measurement (a system delay: electronics, the lens; confounded with X's translation "
-                                   "along the image axial axis, so auto fixes it) and the linear array's beyond the "
-                                   "bi-plane rows' (determined when the table has both kinds of rows)")
+                                   "measurement (a system delay: electronics, the lens; from image positions alone "
+                                   "confounded with X's translation along the image axial axis; the run's wavefront "
+                                   "offsets determine it, so auto estimates it where noise.range_offset_sd_mm says it "
+                                   "is unknown) and the linear array's beyond the bi-plane rows' (determined when the "
+                                   "table has both kinds of rows)")
     range_scale: Nuisance = Field("auto", description="a common relative scale of those measurements (the speed of "
                                   "sound the pipeline assumes)")
     max_correlation: float = Field(0.99, gt=0, lt=1, description="auto: largest |correlation| of a nuisance with any "
@@ -115,6 +121,10 @@ class CalibrationConfig(Section):
     noise: NoiseModel = NoiseModel()
     nuisance: NuisanceConfig = NuisanceConfig()
     robust_loss: Literal["linear", "soft_l1", "huber", "cauchy"] = "linear"
+    wavefront: bool = Field(True, description="ml: the rows' wavefront offsets (the arrival's curvature across each "
+                            "array, which needs no time origin) measure the range offsets, so that an unknown system "
+                            "delay is estimated where calibration.nuisance lets it be (docs/estimators.md \"Nuisance "
+                            "parameters\")")
     group_inflation: bool = Field(True, description="ml: inflate X's covariance wherever the residuals scatter more "
                                   "between pose groups than independent rows predict (an error the acquisitions of "
                                   "one probe orientation share; docs/estimators.md \"Errors a pose group shares\")")

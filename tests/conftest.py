@@ -30,7 +30,7 @@ ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.e
 SLOWEST_FIRST = (
     "test_rehearsal_artefacts.py", "test_protocol.py", "test_recording.py", "test_faults.py", "test_wheel.py",
     "test_adaptive.py", "test_study.py", "test_report.py", "test_pipeline.py", "test_bad_input.py", "test_budget.py",
-    "test_segmentation.py", "test_cli_calibrate.py", "test_run_lock.py", "test_tcp_run.py", "test_observability.py",
+    "test_segmentation.py", "test_wavefront.py", "test_cli_calibrate.py", "test_run_lock.py", "test_tcp_run.py", "test_observability.py",
     "test_ursim.py", "test_igtl.py", "test_calibration.py", "test_artefacts.py",
 )
 

@@ -31,6 +31,7 @@ from mapcal.errors import InputError, Unobservable
 from .fit import (  # noqa: F401 (re-exported: callers import them from here)
     MIN_POSE_GROUPS, CalibrationResult, check_observations, fit_joint, fit_joint_nuisance, unwhitened_residuals, fit_element, _departure, _result, registrable, image_poses, _midplane_roll,
 )
+from . import wavefront
 from .geometry import make_transform
 from .handeye import METHODS as HANDEYE_METHODS  # the AX=XB solvers, named once in handeye.py
 from .model import NUISANCES
@@ -99,14 +100,15 @@ def joint_ml(obs: Observations, cfg: CalibrationConfig) -> CalibrationResult:
             check_observations(rows, cfg)
         notes.append(f"gross-error screen: {len(excluded)} of {len(obs)} acquisitions excluded (chi-square test at "
                      f"alpha {cfg.outlier_alpha:g} in the data's robust scatter)")
-    free, why = choose_nuisances(rows, cfg, x0, c0)
+    found = wavefront.measurements(rows, cfg.noise) if cfg.wavefront else ()
+    free, why = choose_nuisances(rows, cfg, x0, c0, found)
     fit = fit_joint_nuisance(rows, cfg.noise, x0, c0, nuisance=free, robust_loss=cfg.robust_loss,
-                             group_inflation=cfg.group_inflation,
+                             group_inflation=cfg.group_inflation, wavefront=found,
                              robust_scale=cfg.robust_scale)
     x, c, chi2 = fit.x, fit.c, fit.chi2
     notes.append(f"reduced chi-square {chi2:.3f} (1 when the noise model is right); covariance scaled by it")
     result = _result("ml", rows, cfg, x, c, fit.cov[:6, :6], notes)
-    result.nuisance = _nuisance_records(fit, free, why, cfg)
+    result.nuisance = _nuisance_records(fit, free, why, cfg, found)
     if free:
         result.residuals_mm = unwhitened_residuals(rows, cfg.noise, x, c, fit.nuisance)
     if inlier is not None:  # residuals of every row at the final X (the excluded rows' show how far off they are)
@@ -115,9 +117,11 @@ def joint_ml(obs: Observations, cfg: CalibrationConfig) -> CalibrationResult:
     return result
 
 
-def _nuisance_records(fit, free: tuple[int, ...], why: dict[int, str], cfg: CalibrationConfig) -> list[dict]:
+def _nuisance_records(fit, free: tuple[int, ...], why: dict[int, str], cfg: CalibrationConfig,
+                      found=()) -> list[dict]:
     """The calibration file's entry per nuisance the data could hold: name, estimated or fixed, value and SD (a
-    fixed one: 0 and its prior SD, which X's covariance includes as a consider parameter), and why."""
+    fixed one: 0 and its prior SD, which X's covariance includes as a consider parameter), why, and for the
+    offsets the wavefront measurements of them (``wavefront``: mapcal.calibration.wavefront)."""
     prior = {0: cfg.noise.range_offset_sd_mm, 1: 0.0, 2: cfg.noise.range_scale_sd}
     out = []
     for k, reason in why.items():
@@ -126,7 +130,10 @@ def _nuisance_records(fit, free: tuple[int, ...], why: dict[int, str], cfg: Cali
             value, sd = float(fit.nuisance[k]), float(np.sqrt(fit.cov[i, i]))
         else:
             value, sd = 0.0, float(prior[k])
-        out.append({"name": NUISANCES[k], "estimated": k in free, "value": value, "sd": sd, "why": reason})
+        record = {"name": NUISANCES[k], "estimated": k in free, "value": value, "sd": sd, "why": reason}
+        if k < 2 and found:
+            record["wavefront"] = [m.to_json() for m in found if m.coefficients()[k] != 0]
+        out.append(record)
     return out
 
 

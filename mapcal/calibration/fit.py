@@ -19,6 +19,7 @@ from .model import NUISANCES, MeasurementSet, nuisance_jacobian, predict, residu
 from .observability import fisher_covariance, inverse_information, require_observable
 from .observations import Observations, check_pure_translations
 from .registration import pose_groups, register_partial, register_points, roll_from_midplane, roll_transform
+from .wavefront import pseudo_rows
 
 MIN_POSE_GROUPS = 3
 
@@ -150,6 +151,7 @@ def fit_joint_nuisance(
     fix_x: bool = False,
     max_iterations: int = 100,
     group_inflation: bool = False,
+    wavefront: tuple = (),
 ) -> JointFit:
     """Levenberg-Marquardt on the whitened measurement model (model.py), from the given start (nuisances from 0).
 
@@ -161,7 +163,9 @@ def fit_joint_nuisance(
     M-estimator sandwich with the weights the fit converged to (an outlier counts as much as its weight) and the
     chi-square is weighted by them. ``fix_x`` fits only c (and the nuisances). ``group_inflation``: the noise part
     of the covariance is inflated wherever the residuals scatter more between pose groups than the rows'
-    independence predicts (:func:`group_inflation_covariance`). A direction the data leave free gets a huge
+    independence predicts (:func:`group_inflation_covariance`). ``wavefront``: pooled wavefront offsets
+    (mapcal.calibration.wavefront.measurements), fitted as measurements of the free offset nuisances (one extra row
+    of residuals). A direction the data leave free gets a huge
     variance (observability.inverse_information), which the estimators' observability gate refuses.
     """
     ms = MeasurementSet.from_observations(obs, noise)
@@ -191,11 +195,32 @@ def fit_joint_nuisance(
         }[robust_loss]
         return float(rho.sum())
 
+    wf_value, wf_weight, wf_coef = pseudo_rows(wavefront, nuisance)
+    extra = len(wf_value) > 0  # one extra row: slot k the k-th wavefront measurement (at most 2 <= 3 slots)
+    used = ms.weight > 0
+    if extra:
+        used = np.vstack([used, np.arange(3) < len(wf_value)])
+
     def evaluate(x, c, nu):
         res, jac = residuals(ms, x, c, jacobian=True, nuisance=nu if nuisance else None)
         if nuisance:
             jac = np.concatenate([jac, nuisance_jacobian(ms, x, c)], axis=2)
+        if extra:
+            row, row_jac = np.zeros((1, 3)), np.zeros((1, 3, jac.shape[2]))
+            k = len(wf_value)
+            row[0, :k] = wf_weight * (wf_coef @ nu - wf_value)
+            row_jac[0, :k, 9:] = wf_weight[:, None] * wf_coef
+            res, jac = np.vstack([res, row]), np.concatenate([jac, row_jac])
         return res, jac
+
+    def extend(derivative, wavefront_part=None):
+        """A consider derivative (n, 3[, m]) with the extra row: ``wavefront_part`` (k[, m]) or zeros."""
+        if not extra:
+            return derivative
+        row = np.zeros((1, *derivative.shape[1:]))
+        if wavefront_part is not None:
+            row[0, :len(wf_value)] = wavefront_part
+        return np.concatenate([derivative, row])
 
     lam = 1e-6
     res, jac = evaluate(x, c, nu)
@@ -227,9 +252,9 @@ def fit_joint_nuisance(
             lam *= 10.0
             if lam > 1e12:
                 break
-    w = np.where(ms.weight > 0, weights(res), 0.0).ravel()  # the weights the fit converged to (1: linear loss)
+    w = np.where(used, weights(res), 0.0).ravel()  # the weights the fit converged to (1: linear loss)
     j = jac.reshape(-1, jac.shape[2])[:, free]
-    n_used = int((ms.weight > 0).sum())
+    n_used = int(used.sum())
     chi2 = float((w * res.ravel() ** 2).sum() / max(float(w.sum()) - j.shape[1], 1.0))
     size = 9 + len(nuisance)
     keep = np.r_[np.arange(9), 9 + np.asarray(nuisance, int)].astype(int)  # rows of the returned covariance
@@ -243,18 +268,22 @@ def fit_joint_nuisance(
         cov[np.ix_(at, at)] = h_inv @ meat @ h_inv * n_used / max(n_used - j.shape[1], 1)
     if group_inflation:
         groups = np.where(obs.midplane, -1, obs.pose)
+        groups = np.r_[groups, min(groups.min(initial=0), -1) - 1] if extra else groups  # the extra row its own group
         cov[np.ix_(at, at)] += group_inflation_covariance(j, w * res.ravel(), h_inv, groups, cov[np.ix_(at, at)])
     if noise.range_scale_sd > 0 and 2 not in nuisance:
-        cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, range_scale_derivative(ms, x, c), noise.range_scale_sd)
+        cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, extend(range_scale_derivative(ms, x, c),
+                                                                       -wf_weight * wf_coef[:, 2]),
+                                                   noise.range_scale_sd)
     if noise.range_offset_sd_mm > 0 and 0 not in nuisance:  # an unknown system delay: the common offset
-        cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, nuisance_jacobian(ms, x, c)[..., 0],
+        cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, extend(nuisance_jacobian(ms, x, c)[..., 0],
+                                                                       -wf_weight * wf_coef[:, 0]),
                                                    noise.range_offset_sd_mm)
     if noise.biplane_roll_sd_deg > 0:  # the second array's placement: one unknown roll of every 3-D row
-        cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, biplane_roll_derivative(ms, x, c),
+        cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, extend(biplane_roll_derivative(ms, x, c)),
                                                    np.deg2rad(noise.biplane_roll_sd_deg))
     if has_kinematics(obs, noise):  # the arm's DH residual: the same unknown error at every pose
         derivative, sd = kinematic_derivative(obs, ms, x, c, noise)
-        cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, derivative, sd)
+        cov[np.ix_(at, at)] += consider_covariance(j, w, h_inv, extend(derivative), sd)
     return JointFit(x, c, nu, cov, chi2)
 
 

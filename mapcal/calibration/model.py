@@ -29,13 +29,16 @@ from .observations import Observations
 @dataclass(frozen=True)
 class MeasurementSet:
     """Observations arranged for the model: measurements (n, 3), weights (n, 3) = 1/sigma (0 = unused),
-    which rows use range in slot 1 (n,), and the TCP rotations (n, 3, 3) and positions (n, 3, mm)."""
+    which rows use range in slot 1 (n,), the TCP rotations (n, 3, 3) and positions (n, 3, mm), and ``offset_gain``
+    (n, 3): what a range offset does to each slot (the rows' Observations.offset_gain where measured: the lateral
+    position moves too where the receiving aperture is not symmetric; else 0, 1, 0)."""
 
     value: np.ndarray
     weight: np.ndarray
     uses_range: np.ndarray
     rot_tcp: np.ndarray
     t_tcp_mm: np.ndarray
+    offset_gain: np.ndarray | None = None
 
     @classmethod
     def from_observations(cls, obs: Observations, noise: NoiseModel) -> "MeasurementSet":
@@ -52,7 +55,19 @@ class MeasurementSet:
         sigma_z = np.where(midplane, noise.midplane_mm, noise.elevation_mm)
         weight[:, 2] = np.where(full, 1.0 / sigma_z, 0.0)
         b = obs.tcp_to_base_mm
-        return cls(np.nan_to_num(value), weight, uses_range, b[:, :3, :3], b[:, :3, 3])
+        gain = np.tile([0.0, 1.0, 0.0], (n, 1))
+        if obs.offset_gain is not None:
+            measured = np.isfinite(obs.offset_gain).all(axis=1) & ~midplane  # a midplane row: its lateral only
+            gain[measured] = obs.offset_gain[measured]
+            gain[~full, 2] = 0.0
+            lateral_only = np.isfinite(obs.offset_gain[:, 0]) & midplane
+            gain[lateral_only, 0] = obs.offset_gain[lateral_only, 0]
+        return cls(np.nan_to_num(value), weight, uses_range, b[:, :3, :3], b[:, :3, 3], gain)
+
+    @property
+    def gain(self) -> np.ndarray:
+        """(n, 3) offset_gain, defaulting to [0, 1, 0] per row."""
+        return np.tile([0.0, 1.0, 0.0], (len(self.value), 1)) if self.offset_gain is None else self.offset_gain
 
 
 def predict(ms: MeasurementSet, image_to_tcp: np.ndarray, element_mm: np.ndarray):
@@ -64,18 +79,23 @@ def predict(ms: MeasurementSet, image_to_tcp: np.ndarray, element_mm: np.ndarray
 
 
 #: the joint fit's optional nuisance parameters, in this order: a slot-1 measurement (range or axial) is modelled as
-#: (1 + range_scale)·model + range_offset_mm, plus range_offset_linear_mm on the linear array's range rows (that
-#: array's offset beyond the bi-plane rows'); a system delay d makes range_offset_mm = c·d (c: the assumed speed)
+#: (1 + range_scale)·model + g·range_offset_mm, plus g·range_offset_linear_mm on the linear array's range rows (that
+#: array's offset beyond the bi-plane rows'), the lateral and elevation ones as model + g_lateral·(the same
+#: offsets) and model + g_elevation·range_offset_mm, with the row's offset_gain (g_lateral, g, g_elevation) (default
+#: (0, 1, 0)); a system delay d makes range_offset_mm = c·d (c: the assumed speed)
 NUISANCES = ("range_offset_mm", "range_offset_linear_mm", "range_scale")
 
 
 def nuisance_jacobian(ms: MeasurementSet, image_to_tcp, element_mm) -> np.ndarray:
-    """(n, 3, 3) d(whitened residual)/d[NUISANCES] (only slot 1 depends on them)."""
+    """(n, 3, 3) d(whitened residual)/d[NUISANCES]: the scale in slot 1, the offsets through the rows' gains."""
     p, _ = predict(ms, image_to_tcp, element_mm)
     jac = np.zeros((len(p), 3, len(NUISANCES)))
-    w = ms.weight[:, 1]
-    jac[:, 1, 0] = w
-    jac[:, 1, 1] = np.where(ms.uses_range, w, 0.0)
+    w, g = ms.weight[:, 1], ms.gain
+    jac[:, 0, 0] = ms.weight[:, 0] * g[:, 0]  # the lateral position moves too (an asymmetric aperture)
+    jac[:, 0, 1] = np.where(ms.uses_range, ms.weight[:, 0] * g[:, 0], 0.0)
+    jac[:, 1, 0] = w * g[:, 1]
+    jac[:, 2, 0] = ms.weight[:, 2] * g[:, 2]
+    jac[:, 1, 1] = np.where(ms.uses_range, w * g[:, 1], 0.0)
     jac[:, 1, 2] = w * np.where(ms.uses_range, np.hypot(p[:, 1], p[:, 2]), p[:, 1])
     return jac
 
@@ -89,8 +109,10 @@ def residuals(ms: MeasurementSet, image_to_tcp, element_mm, *, jacobian: bool = 
     model = np.stack([p[:, 0], np.where(ms.uses_range, rho, p[:, 1]), p[:, 2]], axis=1)
     scale = 1.0
     if nuisance is not None:
-        scale = 1.0 + nuisance[2]
-        model[:, 1] = model[:, 1] * scale + nuisance[0] + np.where(ms.uses_range, nuisance[1], 0.0)
+        scale, g = 1.0 + nuisance[2], ms.gain
+        model[:, 0] = model[:, 0] + g[:, 0] * (nuisance[0] + np.where(ms.uses_range, nuisance[1], 0.0))
+        model[:, 2] = model[:, 2] + g[:, 2] * nuisance[0]
+        model[:, 1] = model[:, 1] * scale + g[:, 1] * (nuisance[0] + np.where(ms.uses_range, nuisance[1], 0.0))
     res = ms.weight * (model - ms.value)
     if not jacobian:
         return res, None

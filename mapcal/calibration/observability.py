@@ -97,17 +97,24 @@ _PARAMETERS = ("X's rotation x (TCP)", "X's rotation y (TCP)", "X's rotation z (
                "X's translation z (TCP)", "the element's x", "the element's y", "the element's z")
 
 
-def choose_nuisances(obs: Observations, cfg: CalibrationConfig, image_to_tcp, element_mm) -> tuple[tuple[int, ...], dict[int, str]]:
+def choose_nuisances(obs: Observations, cfg: CalibrationConfig, image_to_tcp, element_mm,
+                     wavefront=()) -> tuple[tuple[int, ...], dict[int, str]]:
     """Which NUISANCES the joint fit estimates (``cfg.nuisance``), and for each one the data could hold, why.
 
     At the given X and element (the fit's start), the nuisances are tried in NUISANCES order: an ``auto`` one is
     estimated when, with it and those already chosen free, the Fisher information is not rank-deficient, its
     |correlation| with every other parameter is at most ``cfg.nuisance.max_correlation`` and X's predicted SD
     (scaled by the rows' reduced chi-square) still passes the observability gate. One the rows do not touch (no
-    range rows: no linear-array offset) is not listed."""
+    range rows: no linear-array offset) is not listed. ``wavefront``: pooled wavefront offsets
+    (mapcal.calibration.wavefront), which the information includes as measurements of the offsets."""
     ms = MeasurementSet.from_observations(obs, cfg.noise)
     res, jac = residuals(ms, image_to_tcp, element_mm, jacobian=True)
     jac = np.concatenate([jac, nuisance_jacobian(ms, image_to_tcp, element_mm)], axis=2).reshape(-1, 9 + len(NUISANCES))
+    n_rows = jac.shape[0]
+    if wavefront:  # d(measurement residual)/d nuisance, used while the common offset is free (wavefront.pseudo_rows)
+        rows = np.zeros((len(wavefront), 9 + len(NUISANCES)))
+        rows[:, 9:] = [m.coefficients() / m.sd_mm for m in wavefront]
+        jac = np.vstack([jac, rows])
     chi2 = max(float((res**2).sum()) / max(int((ms.weight > 0).sum()) - 9, 1), 1e-300)
     setting = {0: cfg.nuisance.range_offset, 1: cfg.nuisance.range_offset, 2: cfg.nuisance.range_scale}
     # a linear-array offset beyond the bi-plane rows' needs both kinds of rows
@@ -126,7 +133,8 @@ def choose_nuisances(obs: Observations, cfg: CalibrationConfig, image_to_tcp, el
             why[k] = "fixed: known (its prior SD in calibration.noise is 0)"
             continue
         cols = np.r_[np.arange(9), 9 + np.asarray(chosen + [k], int)]
-        cov, deficient = inverse_information(jac[:, cols].T @ jac[:, cols])
+        j_k = jac[:, cols] if 0 in chosen + [k] else jac[:n_rows, cols]
+        cov, deficient = inverse_information(j_k.T @ j_k)
         sd = np.sqrt(np.diag(cov))
         corr = np.abs(cov[-1, :-1]) / (sd[-1] * sd[:-1])
         worst = int(np.argmax(corr))

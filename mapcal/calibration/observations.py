@@ -4,6 +4,7 @@ estimator consumes (columns as in ../README.md, "Observations table")."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import os
 from dataclasses import dataclass
@@ -42,6 +43,13 @@ class Observations:
                legacy rule of ``midplane``)
     q:         (n, 6) the arm's joint readings (rad) at each row, or None (a table without them: the CSV file)
     robot:     the arm those readings are of (a mapcal.kinematics.TABLES name), None without ``q``
+    wavefront_mm: (n, 2, 3) per row and array (first, second) the wavefront offset, its SD and its derivative by a
+               common range scale (mm, mapcal.acoustics.wavefront; NaN where not fitted), or None (a table without
+               them: the CSV file)
+    wavefront_sensitivity: (first (n, m), second (n, m2) or None) d offset / d(element path), or None
+    offset_gain: (n, 3) per row what one range offset of every path does to its segmented position: d(lateral,
+               range, 0) (linear-array rows) or d(lateral, axial, elevation) (bi-plane rows) per mm (NaN where not
+               known), or None
     """
 
     pose: np.ndarray
@@ -52,6 +60,9 @@ class Observations:
     midplane_flag: np.ndarray | None = None
     q: np.ndarray | None = None
     robot: str | None = None
+    wavefront_mm: np.ndarray | None = None
+    wavefront_sensitivity: tuple | None = None
+    offset_gain: np.ndarray | None = None
 
     def __post_init__(self):
         n = len(self.pose)
@@ -62,6 +73,10 @@ class Observations:
             shapes["q"] = (n, 6)
             if self.robot is None:
                 raise ValueError("Observations.q needs the robot whose joint readings they are")
+        if self.wavefront_mm is not None:
+            shapes["wavefront_mm"] = (n, 2, 3)
+        if self.offset_gain is not None:
+            shapes["offset_gain"] = (n, 3)
         for name, shape in shapes.items():
             if np.shape(getattr(self, name)) != shape:
                 raise ValueError(f"Observations.{name} has shape {np.shape(getattr(self, name))}, expected {shape}")
@@ -118,8 +133,19 @@ class Observations:
     def subset(self, mask) -> "Observations":
         flag = None if self.midplane_flag is None else self.midplane_flag[mask]
         q = None if self.q is None else self.q[mask]
+        wf = None if self.wavefront_mm is None else self.wavefront_mm[mask]
+        sens = None if self.wavefront_sensitivity is None else \
+            tuple(None if a is None else a[mask] for a in self.wavefront_sensitivity)
+        gain = None if self.offset_gain is None else self.offset_gain[mask]
         return Observations(self.pose[mask], self.point[mask], self.tcp_pose[mask], self.image_mm[mask],
-                            self.range_mm[mask], flag, q, self.robot)
+                            self.range_mm[mask], flag, q, self.robot, wf, sens, gain)
+
+    def with_wavefront(self, wavefront_mm, sensitivity=None, offset_gain=None) -> "Observations":
+        """A copy with the wavefront offsets (n, 2, 3), their sensitivities and the rows' offset gains (n, 3)
+        (see the class docstring)."""
+        return dataclasses.replace(self, wavefront_mm=np.asarray(wavefront_mm, float).reshape(len(self), 2, 3),
+                                   wavefront_sensitivity=sensitivity,
+                                   offset_gain=None if offset_gain is None else np.asarray(offset_gain, float))
 
     def select_poses(self, pose_ids) -> "Observations":
         return self.subset(np.isin(self.pose, pose_ids))

@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from mapcal.config import load_config
 from mapcal.errors import InputError
 from mapcal.fileio import atomic_write_json, output_file
@@ -22,6 +24,20 @@ def _observations_path(args) -> Path:
             raise InputError(f"{str(args.run_dir)!r} is not a run directory: it has no observations.csv")
         return path
     raise InputError("nothing to calibrate: give a run directory or --observations F.csv")
+
+
+def _with_wavefront(obs, folder: Path, config):
+    """The table of a run directory with what its CSV cannot hold, the rows' wavefront offsets and offset gains
+    (docs/estimators.md "Nuisance parameters"), when the run's own observations are the same rows; else ``obs``."""
+    from mapcal.protocol.dataset import RunDirectory
+    from mapcal.protocol.evaluation import run_observations
+
+    full = run_observations(RunDirectory.open(folder), config.rig.arm_model())
+    same = len(full) == len(obs) and np.allclose(full.tcp_pose, obs.tcp_pose, atol=1e-9) and \
+        np.allclose(np.nan_to_num(full.image_mm), np.nan_to_num(obs.image_mm), atol=1e-4)
+    if not same or full.wavefront_mm is None:
+        return obs
+    return obs.with_wavefront(full.wavefront_mm, full.wavefront_sensitivity, full.offset_gain)
 
 
 def _tcp_offset(args):
@@ -52,7 +68,10 @@ def calibrate_command(args) -> int:
         output_file(args.out)
     config = load_config(args.config)
     cfg = config.calibration
-    obs = read_observations_csv(_observations_path(args), robot=config.rig.arm_model())  # the arm of its q columns
+    path = _observations_path(args)
+    obs = read_observations_csv(path, robot=config.rig.arm_model())  # the arm of its q columns
+    if args.run_dir and (Path(args.run_dir) / "run.json").is_file():
+        obs = _with_wavefront(obs, Path(args.run_dir), config)
     result = calibrate(obs, cfg, args.method)
     doc = result.to_json(tcp_offset=_tcp_offset(args))
     if args.out:

@@ -15,6 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mapcal.acoustics.segmentation import segment
+from mapcal.acoustics.wavefront import wavefront_offsets
 from mapcal.config import Config
 from mapcal.outputs.sequence import thumbnail
 from mapcal.protocol.dataset import Acquisition, RunDirectory
@@ -58,6 +59,7 @@ def finish(rig, config: Config, run: RunDirectory, cap: Capture, arm=None) -> Ac
     t0 = time.perf_counter()
     data = cap.data() if callable(cap.data) else cap.data
     seg = segment(data, config.segmentation)
+    wf = wavefront_offsets(seg, data.elements_mm, data.elements2_mm)
     t1 = time.perf_counter()
     acq = Acquisition(
         index=cap.index, group=cap.group, point=cap.point, tcp_pose=cap.tcp_pose, q=cap.q,
@@ -67,6 +69,10 @@ def finish(rig, config: Config, run: RunDirectory, cap: Capture, arm=None) -> Ac
         rf2=data.rf2[0] if config.backend.save_raw and data.rf2 is not None else None,
         thumbnail=thumbnail(data.rf[0], config.sequence.decimation, config.sequence.range_db)
         if config.sequence.thumbnails else None,
+        wavefront_mm=np.stack([wf.offset_mm[0], wf.sd_mm[0], wf.scale_mm[0]], axis=1),
+        wavefront_sensitivity=wf.sensitivity[0][0].astype(np.float32),
+        wavefront_sensitivity2=None if wf.sensitivity[1] is None else wf.sensitivity[1][0].astype(np.float32),
+        offset_gain=wf.offset_gain[0],
     )
     run.record(acq)
     rig.timers["segmentation"] += t1 - t0

@@ -77,8 +77,9 @@ def fit_estimate(obs: Observations, cfg: CalibrationConfig, start=None) -> Estim
             x0, c0, rows = ge.x, ge.c, obs.subset(ge.inlier)
             check_observations(rows, cfg)
         # the SD the next groups can reduce: without the second array's placement (as without the arm's kinematic
-        # term: the online rows have no joint readings)
-        online = cfg.noise.model_copy(update={"biplane_roll_sd_deg": 0.0})
+        # term: the online rows have no joint readings) and without an unknown range offset (the final fit
+        # estimates it from the wavefront offsets, which the online rows do not carry)
+        online = cfg.noise.model_copy(update={"biplane_roll_sd_deg": 0.0, "range_offset_sd_mm": 0.0})
         x, c, cov, chi2 = fit_joint(rows, online, x0, c0, robust_loss=cfg.robust_loss, robust_scale=cfg.robust_scale)
     except (InputError, np.linalg.LinAlgError):
         return None
@@ -551,7 +552,9 @@ def run_adaptive(rig, config: Config, run: RunDirectory, midplane: dict, pipelin
         if peak is not None and peak.ok:
             row = {"tcp_pose": np.asarray(peak.tcp_pose, float).tolist(), "q": np.asarray(peak.q, float).tolist(),
                    "lateral_mm": float(peak.image_mm[0]), "range_mm": float(peak.range_mm),
-                   "search_group": int(g), "search_lateral_mm": float(decision["lateral_mm"])}
+                   "search_group": int(g), "search_lateral_mm": float(decision["lateral_mm"]),
+                   "offset_gain": None if peak.offset_gain is None else
+                   [None if not np.isfinite(v) else float(v) for v in peak.offset_gain]}
         searches.append({"group": g, "lateral_mm": float(decision["lateral_mm"]),
                        "found": row is not None, "offset_mm": None if not res.ok else float(res.offset_mm),
                        "sd_mm": None if not res.ok else float(res.sd_mm), "message": res.message,

@@ -45,7 +45,9 @@ _SCALAR_INT = ("index", "group", "point")
 _SCALAR_FLOAT = ("range_mm", "amplitude", "snr_db", "time_s")
 _VECTORS = {"tcp_pose": 6, "q": 6, "image_mm": 3}
 _REQUIRED_KEYS = (*_SCALAR_INT, *_VECTORS, *_SCALAR_FLOAT, "ok")
-_FILE_KEYS = (*_REQUIRED_KEYS, "rf", "rf2", "thumbnail", "quality")  # what an acquisition file may hold; nothing else is read
+_OPTIONAL_ARRAYS = ("rf", "rf2", "thumbnail", "wavefront_mm", "wavefront_sensitivity", "wavefront_sensitivity2",
+                    "offset_gain")
+_FILE_KEYS = (*_REQUIRED_KEYS, *_OPTIONAL_ARRAYS, "quality")  # what an acquisition file may hold; nothing else is read
 
 
 LOCK_NAME = ".lock"
@@ -163,6 +165,11 @@ class Acquisition:
                mapcal.outputs.sequence.thumbnail), the frame image of the run's PLUS sequence file
     quality:   segmentation's quality flags (bits of mapcal.acoustics.arrivals, e.g. PULSE_MISMATCH); 0 in files
                recorded before it was stored
+    wavefront_mm: optional (2, 3) per array (first, second): the wavefront offset, its SD and its derivative by a
+               common range scale (mm; mapcal.acoustics.wavefront), NaN where not fitted; None in older files
+    wavefront_sensitivity, wavefront_sensitivity2: optional (n_elements,) d offset / d(element path) of each array
+    offset_gain: optional (3,) what one range offset of every path does to image_mm / range_mm: d(lateral, range, 0)
+               or, for a bi-plane row, d(lateral, axial, elevation) per mm of offset (mapcal.acoustics.wavefront)
     """
 
     index: int
@@ -180,6 +187,10 @@ class Acquisition:
     rf2: np.ndarray | None = None
     thumbnail: np.ndarray | None = None
     quality: int = 0
+    wavefront_mm: np.ndarray | None = None
+    wavefront_sensitivity: np.ndarray | None = None
+    wavefront_sensitivity2: np.ndarray | None = None
+    offset_gain: np.ndarray | None = None
 
     def __post_init__(self):
         def put(name, value):
@@ -218,6 +229,16 @@ class Acquisition:
             if a.dtype != np.uint8 or a.ndim != 2:
                 raise InputError(f"Acquisition.thumbnail must be a 2-D uint8 image, got {a.dtype} {a.shape}")
             put("thumbnail", _frozen_array(a, "thumbnail", None, dtype=np.uint8))
+        if self.wavefront_mm is not None:
+            put("wavefront_mm", _frozen_array(self.wavefront_mm, "wavefront_mm", (2, 3)))
+        if self.offset_gain is not None:
+            put("offset_gain", _frozen_array(self.offset_gain, "offset_gain", (3,)))
+        for name in ("wavefront_sensitivity", "wavefront_sensitivity2"):
+            if getattr(self, name) is not None:
+                a = np.asarray(getattr(self, name))
+                if a.ndim != 1 or a.dtype.kind != "f":
+                    raise InputError(f"Acquisition.{name} must be a 1-D float array, got {a.dtype} {a.shape}")
+                put(name, _frozen_array(a, name, None, dtype=a.dtype))
         if not (np.all(np.isfinite(self.tcp_pose)) and np.all(np.isfinite(self.q)) and math.isfinite(self.time_s)):
             raise InputError(f"acquisition {self.index}: tcp_pose, q and time_s must be finite")
         if np.any(np.isinf(self.image_mm)) or math.isinf(self.range_mm):
@@ -258,7 +279,7 @@ class Acquisition:
         out.update({name: np.asarray(getattr(self, name), dtype=float) for name in (*_VECTORS, *_SCALAR_FLOAT)})
         out["ok"] = np.asarray(self.ok, dtype=bool)
         out["quality"] = np.asarray(self.quality, dtype=np.int64)
-        out.update({name: getattr(self, name) for name in ("rf", "rf2", "thumbnail") if getattr(self, name) is not None})
+        out.update({name: getattr(self, name) for name in _OPTIONAL_ARRAYS if getattr(self, name) is not None})
         return out
 
     @classmethod
@@ -277,13 +298,20 @@ class Acquisition:
                 kw[k] = v.item()
             for k in _VECTORS:
                 kw[k] = data[k]
-            for k in ("rf", "rf2", "thumbnail"):
+            for k in _OPTIONAL_ARRAYS:
                 kw[k] = data.get(k)
             if "quality" in data:
                 kw["quality"] = np.asarray(data["quality"]).item()
             return cls(**kw)
         except (ValueError, TypeError) as exc:
             raise InputError(f"{source} is not a valid mapcal acquisition: {exc}") from None
+
+
+def _stack(vectors: list) -> np.ndarray | None:
+    """(n, m) of n equally long vectors, or None when any is missing or they differ in length."""
+    if any(v is None for v in vectors) or len({len(v) for v in vectors}) != 1:
+        return None
+    return np.array(vectors, dtype=float)
 
 
 def _utc_now() -> str:
@@ -593,7 +621,7 @@ class RunDirectory:
         from mapcal.calibration.observations import Observations  # scipy: only when needed
 
         rows = [a for a in self.acquisitions(rf=False) if a.ok or include_failed]
-        return Observations.build(
+        obs = Observations.build(
             [a.group for a in rows], [a.point for a in rows],
             np.array([a.tcp_pose for a in rows], dtype=float).reshape(-1, 6),
             np.array([a.image_mm for a in rows], dtype=float).reshape(-1, 3),
@@ -601,6 +629,12 @@ class RunDirectory:
             np.zeros(len(rows), bool),  # acquisitions are bi-plane or linear-array rows; midplane rows come from midplane.json
             None if robot is None else np.array([a.q for a in rows], dtype=float).reshape(-1, 6), robot,
         )
+        if not rows or any(a.wavefront_mm is None for a in rows):  # a run recorded before they were stored
+            return obs
+        gain = None if any(a.offset_gain is None for a in rows) else np.array([a.offset_gain for a in rows])
+        return obs.with_wavefront(np.array([a.wavefront_mm for a in rows]),
+                                  (_stack([a.wavefront_sensitivity for a in rows]),
+                                   _stack([a.wavefront_sensitivity2 for a in rows])), gain)
 
     def export_observations(self, path=None) -> Path:
         """Write observations.csv (docs/formats.md) of the ok acquisitions atomically, by default into the run

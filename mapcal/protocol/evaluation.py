@@ -126,10 +126,18 @@ def run_observations(run: RunDirectory, robot: str | None = None) -> Observation
     q = None
     if robot is not None and all(r.get("q") is not None for r in rows):
         q = np.concatenate([obs.q.reshape(-1, 6), [r["q"] for r in rows]])
-    return Observations.build(
+    out = Observations.build(
         np.concatenate([obs.pose, np.full(len(rows), group)]), np.concatenate([obs.point, np.arange(len(rows))]),
         np.concatenate([obs.tcp_pose, [r["tcp_pose"] for r in rows]]), np.concatenate([obs.image_mm, image]),
         np.concatenate([obs.range_mm, rng]), np.concatenate([obs.midplane, np.ones(len(rows), bool)]), q, robot)
+    if obs.wavefront_mm is None:
+        return out
+    sens = tuple(None if a is None else np.vstack([a, np.zeros((len(rows), a.shape[1]))])
+                 for a in obs.wavefront_sensitivity)  # the midplane rows have no wavefront offset
+    row_gain = np.array([[np.nan if v is None else v for v in (r.get("offset_gain") or [None] * 3)] for r in rows],
+                        float).reshape(-1, 3)  # a midplane row recorded before they were stored: none
+    gain = None if obs.offset_gain is None else np.vstack([obs.offset_gain, row_gain])
+    return out.with_wavefront(np.concatenate([obs.wavefront_mm, np.full((len(rows), 2, 3), np.nan)]), sens, gain)
 
 
 def report_run(run: RunDirectory, config: Config, recorder=None, *, rig_frames=None) -> dict:

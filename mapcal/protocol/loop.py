@@ -18,11 +18,12 @@ from tqdm import tqdm
 
 from mapcal.acoustics.midplane import midplane_search
 from mapcal.acoustics.segmentation import segment
+from mapcal.acoustics.wavefront import wavefront_offsets
 from mapcal.calibration.geometry import apply, pose_to_transform_m, transform_m_to_pose
 from mapcal.config import Config
 from mapcal.errors import InputError, interrupt_in, interrupt_name
 from mapcal.outputs.recording import NullRecorder
-from mapcal.probe import cad_image_to_tcp_mm
+from mapcal.probe import arrays, cad_image_to_tcp_mm
 from mapcal.protocol.backends import Arm, Receiver
 from mapcal.protocol.acquire import Pipeline, Progress
 from mapcal.protocol.dataset import RunDirectory
@@ -214,7 +215,7 @@ def find_midplane(rig: Rig, config: Config, start_pose: np.ndarray, pipeline: Pi
     element_image = np.array([seg.lateral_mm[0], seg.range_mm[0], 0.0])
     record["corrected_tcp_pose"] = transform_m_to_pose(corrected).tolist()
     record["element_image_mm"] = element_image.tolist()
-    rows = [_midplane_row(rig, seg)]
+    rows = [_midplane_row(rig, seg, config)]
     extra = []
     for offset in config.midplane.extra_lateral_mm:  # one that sees nothing (a holder far off) is recorded, no row
         try:
@@ -223,16 +224,20 @@ def find_midplane(rig: Rig, config: Config, start_pose: np.ndarray, pipeline: Pi
             extra.append({**e.record, "tcp_pose": None})
             continue
         extra.append({**rec, "tcp_pose": transform_m_to_pose(pose).tolist()})
-        rows.append(_midplane_row(rig, seg))
+        rows.append(_midplane_row(rig, seg, config))
     record["extra"] = extra
     record["rows"] = rows
     return record, np.asarray(record["corrected_tcp_pose"]), element_image
 
 
-def _midplane_row(rig: Rig, seg) -> dict:
-    """A midplane observation where a search left the arm: the element is in the midplane (elevation 0)."""
+def _midplane_row(rig: Rig, seg, config: Config) -> dict:
+    """A midplane observation where a search left the arm: the element is in the midplane (elevation 0), with
+    what a range offset does to its lateral and range (``offset_gain``, mapcal.acoustics.wavefront)."""
+    linear, _ = arrays(config.probe)
+    gain = wavefront_offsets(seg, linear.positions_mm).offset_gain[0]
     return {"tcp_pose": rig.arm.get_actual_tcp_pose().tolist(), "q": rig.arm.get_actual_q().tolist(),
-            "lateral_mm": float(seg.lateral_mm[0]), "range_mm": float(seg.range_mm[0])}
+            "lateral_mm": float(seg.lateral_mm[0]), "range_mm": float(seg.range_mm[0]),
+            "offset_gain": [None if not np.isfinite(v) else float(v) for v in gain]}
 
 
 def plan_run(rig: Rig, config: Config, corrected_pose: np.ndarray, element_image_mm: np.ndarray) -> Plan:
