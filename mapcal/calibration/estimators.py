@@ -121,7 +121,8 @@ def _nuisance_records(fit, free: tuple[int, ...], why: dict[int, str], cfg: Cali
                       found=()) -> list[dict]:
     """The calibration file's entry per nuisance the data could hold: name, estimated or fixed, value and SD (a
     fixed one: 0 and its prior SD, which X's covariance includes as a consider parameter), why, and for the
-    offsets the wavefront measurements of them (``wavefront``: mapcal.calibration.wavefront)."""
+    offsets the wavefront measurements the fit used (``wavefront``: mapcal.calibration.wavefront; only while the
+    common offset is estimated)."""
     prior = {0: cfg.noise.range_offset_sd_mm, 1: 0.0, 2: cfg.noise.range_scale_sd}
     out = []
     for k, reason in why.items():
@@ -131,7 +132,7 @@ def _nuisance_records(fit, free: tuple[int, ...], why: dict[int, str], cfg: Cali
         else:
             value, sd = 0.0, float(prior[k])
         record = {"name": NUISANCES[k], "estimated": k in free, "value": value, "sd": sd, "why": reason}
-        if k < 2 and found:
+        if k < 2 and found and 0 in free:  # the measurements the fit used (wavefront.pseudo_rows)
             record["wavefront"] = [m.to_json() for m in found if m.coefficients()[k] != 0]
         out.append(record)
     return out
