@@ -169,7 +169,18 @@ def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
         if np.asarray(value).dtype == object:
             raise ValueError(f"refusing to save object array {name!r}: mapcal files never hold pickled objects")
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
+    archive = zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED, allowZip64=True)  # what np.savez writes
+    try:
+        for name, value in arrays.items():
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+        archive.close()
+    except BaseException:
+        # a stop signal (KeyboardInterrupt) that lands while zipfile opens a member leaves the archive marked as
+        # being written, and its close (np.savez's, or the garbage collector's) then raises a ValueError that hides
+        # the stop: the in-memory archive is dropped instead; nothing was written to disk
+        archive.fp = None
+        raise
     atomic_write_bytes(path, buf.getvalue())
 
 

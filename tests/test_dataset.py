@@ -442,3 +442,21 @@ def test_sigkill_at_a_random_moment_then_resume(tmp_path):
     assert final.acquisitions() == [make_acquisition(i, rf_shape=(64, 1024)) for i in range(n)]
     assert len([f for f in _files(rd) if not f.startswith(".")]) == n
     assert_same_observations(read_observations_csv(final.export_observations()), final.observations())
+
+
+def test_a_stop_signal_inside_the_npz_writer_is_the_stop_not_a_crash(tmp_path, monkeypatch):
+    """A signal (mapcal.cli turns it into KeyboardInterrupt) that lands inside numpy's zip writer reached the run as
+    zipfile's "Can't close the ZIP file while there is an open writing handle" ValueError, a traceback and exit 1
+    (tests/test_faults.py's SIGHUP, CI 2026-12-22): atomic_save_npz lets the KeyboardInterrupt through, nothing is
+    written, and the dropped archive raises nothing later."""
+    import zipfile
+
+    from mapcal.fileio import atomic_save_npz
+
+    def interrupted(*args, **kwargs):  # where the CI's signal landed: while zipfile opened a member for writing
+        raise KeyboardInterrupt("SIGHUP")
+
+    monkeypatch.setattr(zipfile, "_get_compressor", interrupted)
+    with pytest.raises(KeyboardInterrupt, match="SIGHUP"):
+        atomic_save_npz(tmp_path / "a.npz", x=np.zeros(3), y=np.ones(2))
+    assert list(tmp_path.iterdir()) == []
