@@ -42,6 +42,47 @@ def test_additivity_and_shares_of_a_constructed_table():
                         )["additivity"]["tre_centre_mm"]["ratio"] == pytest.approx(0.5)
 
 
+def _vector_rows(errors: dict) -> list[dict]:
+    """CSV-like rows with error vectors: ``errors`` maps each set of sources on to one (3,) vector per seed, used for
+    all three metrics."""
+    from mapcal.study.budget import ERROR_VECTORS
+
+    rows = []
+    for on, per_seed in errors.items():
+        for seed, v in enumerate(per_seed):
+            v = np.asarray(v, float)
+            row = {"on": on, "ok": "True", "seed": str(seed)}
+            for m, cols in ERROR_VECTORS.items():
+                row[m] = str(np.linalg.norm(v))
+                row.update({c: str(x) for c, x in zip(cols, v)})
+            rows.append(row)
+    return rows
+
+
+def test_the_paired_variances_take_the_floor_out_and_add_up_for_independent_sources():
+    """The floor's error e0 is large and points along a's effect: the unpaired excess of "a alone" (|e0 + da|^2 -
+    |e0|^2) carries 2 e0.da, the paired one is |da|^2 exactly; with a's and b's effects orthogonal and additive the
+    paired check is exactly 1; "a off" (= "b alone") is paired against "all", so it is |da|^2 again."""
+    e0 = [np.array([3.0, 0, 0]), np.array([0, 3.0, 0])]
+    da = [np.array([1.0, 0, 0]), np.array([0, 1.0, 0])]
+    db = [np.array([0, 0, 2.0]), np.array([0, 0, -2.0])]
+    rows = _vector_rows({"": e0, "a": [e + d for e, d in zip(e0, da)], "b": [e + d for e, d in zip(e0, db)],
+                         "a,b": [e + d + f for e, d, f in zip(e0, da, db)]})
+    t = budget_table(rows, ["a", "b"])
+    by = {r["cell"]: r for r in t["rows"]}
+    assert by["a alone"]["paired_ms_tre_centre_mm"] == pytest.approx(1.0)
+    assert by["b alone"]["paired_ms_tre_centre_mm"] == pytest.approx(4.0)
+    assert by["all"]["paired_ms_tre_centre_mm"] == pytest.approx(5.0) and by["none"]["paired_ms_tre_centre_mm"] == 0
+    assert by["a off"]["paired_ms_tre_centre_mm"] == pytest.approx(1.0)  # all minus (b alone): a's effect
+    assert by["a alone"]["ms_tre_centre_mm"] - by["none"]["ms_tre_centre_mm"] == pytest.approx(7.0)  # 1 + 2*3*1
+    assert t["paired_additivity"]["tre_centre_mm"]["ratio"] == pytest.approx(1.0)
+    assert by["b alone"]["share"] == pytest.approx(0.8) and by["all"]["n_paired"] == 2
+    # an interaction: with b on, a's effect doubles; the paired check then says the sources do not add up
+    rows = _vector_rows({"": e0, "a": [e + d for e, d in zip(e0, da)], "b": [e + d for e, d in zip(e0, db)],
+                         "a,b": [e + 2 * d + f for e, d, f in zip(e0, da, db)]})
+    assert budget_table(rows, ["a", "b"])["paired_additivity"]["tre_centre_mm"]["ratio"] == pytest.approx(5 / 8)
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--sources", "thermometer,bogus"], "unknown source 'bogus'"),
     (["--seeds", "0"], "--seeds must be at least 1"),

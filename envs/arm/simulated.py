@@ -146,7 +146,7 @@ class SimulatedArm:
         self._T_tf = np.linalg.inv(self._T_ft)
 
     def reseed(self, rng: np.random.Generator) -> None:
-        """Replace the encoder-noise and repeatability streams (the protocol keys them by acquisition index, so
+        """Replace the encoder-noise and repeatability streams (the protocol keys them by the pose, group and point, so
         a resumed run draws the same errors as an uninterrupted one). The DH error stays as built."""
         self._rng_encoder, self._rng_repeat = rng.spawn(2)
 

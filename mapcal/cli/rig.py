@@ -42,10 +42,12 @@ def make_rig(config: Config, seed: int) -> Rig:
         else:
             receiver = NpzDirectoryReceiver(_npz_dir(config), b.receiver_timeout_s, latest=b.npz_latest)
 
-        def reseed(index: int) -> None:
-            arm.reseed(np.random.default_rng([seed, 2, index]))
+        def reseed(group: int, point: int) -> None:
+            # keyed by the pose (its group and point), not the acquisition index: a plan visited in another order
+            # (the travel-time optimiser breaks near-ties differently under a um change) draws the same errors
+            arm.reseed(np.random.default_rng([seed, 2, group, point]))
             if isinstance(receiver, SimulatedReceiver):
-                receiver.rng = np.random.default_rng([seed, 3, index])
+                receiver.rng = np.random.default_rng([seed, 3, group, point])
 
         truth = {
             "image_to_tcp": arm.true_image_to_tcp_mm().tolist(),

@@ -40,8 +40,8 @@ def capture(rig, config: Config, index: int, group: int, point: int, tcp_pose: n
     """Move to ``tcp_pose`` (m, rotvec) and acquire: acquisition ``index``'s raw record.
     ``rig``: a mapcal.protocol.loop.Rig (its arm, receiver and timers)."""
     proto = config.protocol
-    if rig.reseed is not None:
-        rig.reseed(index)
+    if rig.reseed is not None:  # the simulation's noise keyed by the pose, not by when it is visited
+        rig.reseed(int(group), int(point))
     t0 = time.perf_counter()
     rig.arm.move_l(np.asarray(tcp_pose, dtype=float), proto.linear_speed, proto.linear_acceleration)
     tcp, q = rig.arm.get_actual_tcp_pose(), rig.arm.get_actual_q()

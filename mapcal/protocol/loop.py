@@ -34,14 +34,14 @@ from mapcal.protocol.plan import Plan, build_plan
 @dataclass
 class Rig:
     """The backends of one run. ``check`` validates TCP targets (reachability, collisions) before any motion;
-    ``reseed`` keys the simulation's noise by acquisition; ``truth`` is the simulation's truth record;
+    ``reseed(group, point)`` keys the simulation's noise by the pose; ``truth`` is the simulation's truth record;
     ``recorder`` logs the run to rerun (mapcal.outputs.recording; a NullRecorder records nothing)."""
 
     arm: Arm
     receiver: Receiver
     kind: str
     check: Callable | None = None
-    reseed: Callable[[int], None] | None = None
+    reseed: Callable[[int, int], None] | None = None
     truth: dict | None = None
     stop_errors: tuple = (RigStopped,)
     timers: dict = field(default_factory=lambda: dict.fromkeys(("motion", "acoustics", "segmentation", "recording"), 0.0))

@@ -28,7 +28,13 @@ SOURCES = {
     "thermometer": {"water_temperature_error_c": 0.0},
 }
 BUDGET_METRICS = ("rotation_error_deg", "translation_error_mm", "tre_centre_mm")
-BUDGET_COLUMNS = ("study", "cell_id", "repeat", "seed", "on", "method", "ok", *BUDGET_METRICS, "error")
+#: each metric's error vector, three trials.csv columns: X's rotation error as a rotation vector (deg, TCP frame,
+#: X = exp(e)·truth), its translation error (mm, TCP frame), the image centre's displacement (mm, TCP frame)
+ERROR_VECTORS = {"rotation_error_deg": ("err_rx_deg", "err_ry_deg", "err_rz_deg"),
+                 "translation_error_mm": ("err_tx_mm", "err_ty_mm", "err_tz_mm"),
+                 "tre_centre_mm": ("tre_x_mm", "tre_y_mm", "tre_z_mm")}
+BUDGET_COLUMNS = ("study", "cell_id", "repeat", "seed", "on", "method", "ok", *BUDGET_METRICS,
+                  *(c for cols in ERROR_VECTORS.values() for c in cols), "error")
 
 
 def active_sources(config) -> list[str]:
@@ -96,8 +102,8 @@ def budget_trial(spec: dict, _cfg=None) -> list[dict]:
     error and the TRE at the image centre against the rig's truth (no held-out split, no report: those are the
     rehearsal's, not the budget's)."""
     from mapcal.calibration.estimators import calibrate
-    from mapcal.calibration.geometry import transform_error
-    from mapcal.calibration.metrics import target_registration_error
+    from mapcal.calibration.geometry import apply, transform_error
+    from mapcal.calibration.metrics import image_targets_mm, x_error_vector
     from mapcal.cli.rig import make_rig
     from mapcal.protocol.dataset import RunDirectory
     from mapcal.protocol.evaluation import run_observations
@@ -122,52 +128,103 @@ def budget_trial(spec: dict, _cfg=None) -> list[dict]:
             return [{"method": config.calibration.method, "ok": False, "error": str(exc)}]
     truth = np.asarray(rig.truth["image_to_tcp"])
     rot, t = transform_error(result.image_to_tcp, truth)
+    centre = image_targets_mm()["centre"]
+    vectors = {"rotation_error_deg": np.degrees(x_error_vector(result.image_to_tcp, truth)[:3]),
+               "translation_error_mm": result.image_to_tcp[:3, 3] - truth[:3, 3],
+               "tre_centre_mm": apply(result.image_to_tcp, centre) - apply(truth, centre)}
     return [{"method": result.method, "ok": True, "rotation_error_deg": rot, "translation_error_mm": t,
-             "tre_centre_mm": target_registration_error(result.image_to_tcp, truth)["centre"]}]
+             "tre_centre_mm": float(np.linalg.norm(vectors["tre_centre_mm"])),
+             **{c: float(v) for m, cols in ERROR_VECTORS.items() for c, v in zip(cols, vectors[m])}}]
 
 
 # ------------------------------------------------------------------------------------------------ the table
+def _error_vectors(rows: list[dict], metric: str) -> dict[int, np.ndarray]:
+    """seed -> (3,) error vector of ``metric`` of the finished rows (those written before the vectors: none)."""
+    out = {}
+    for r in rows:
+        if str(r.get("ok")) in ("True", "1", "true"):
+            try:
+                v = np.array([float(r[c]) for c in ERROR_VECTORS[metric]])
+            except (KeyError, TypeError, ValueError):
+                continue
+            if np.all(np.isfinite(v)):
+                out[int(r["seed"])] = v
+    return out
+
+
+def _paired_ms(a: dict, b: dict) -> tuple[float, int]:
+    """Mean over the seeds both have of |a - b|^2, and how many seeds that is."""
+    common = sorted(set(a) & set(b))
+    if not common:
+        return float("nan"), 0
+    return float(np.mean([np.sum((a[k] - b[k]) ** 2) for k in common])), len(common)
+
+
 def budget_table(rows: list[dict], sources: list[str]) -> dict:
-    """The budget from trial rows (CSV strings or numbers; one per set of sources ``on`` and seed): per cell the RMS over seeds of
-    each metric, its mean square, and the TRE's share of the all-sources excess over the floor (alone: what the
-    source adds to the floor; off: what turning it off saves); and the additivity check per metric."""
+    """The budget from trial rows (CSV strings or numbers; one per set of sources ``on`` and seed).
+
+    Per cell: the RMS over seeds of each metric and its mean square; and the **paired** variance, the mean square
+    over seeds of the change in the error vector (ERROR_VECTORS) that the cell's sources make on the same seed (common
+    random numbers): "s alone" against "none" (what s adds), "all" against "none", "s off" against "all" (what
+    turning s off removes). The paired values do not carry the floor's draws (the unpaired excess, alone minus
+    none in mean squares, carries 2·e_floor·Δ, which averages to zero only over many seeds). The additivity check per
+    metric, both ways: Σ over sources of the alone value against the all value, and their ratio. ``share``: the
+    TRE's paired value over the all value (unpaired where the rows have no vectors)."""
+    vectors = {m: {",".join(on): _error_vectors([r for r in rows if r["on"] == ",".join(on)], m)
+                   for _, on in cells(sources)} for m in BUDGET_METRICS}
+    everything = ",".join(sources)
     table = []
     for label, on in cells(sources):
         cell_rows = [r for r in rows if r["on"] == ",".join(on)]
         mine = [r for r in cell_rows if str(r.get("ok")) in ("True", "1", "true")]
         ms = {m: float(np.mean([float(r[m]) ** 2 for r in mine])) if mine else float("nan") for m in BUDGET_METRICS}
+        reference, other = ("", ",".join(on)) if not label.endswith(" off") else (",".join(on), everything)
+        paired = {m: _paired_ms(vectors[m][other], vectors[m][reference]) for m in BUDGET_METRICS}
         table.append({"cell": label, "on": list(on), "n": len(mine), "n_failed": len(cell_rows) - len(mine),
-                      **{f"rms_{m}": float(np.sqrt(v)) for m, v in ms.items()}, **{f"ms_{m}": v for m, v in ms.items()}})
+                      **{f"rms_{m}": float(np.sqrt(v)) for m, v in ms.items()}, **{f"ms_{m}": v for m, v in ms.items()},
+                      **{f"paired_ms_{m}": v for m, (v, _) in paired.items()},
+                      "n_paired": paired["tre_centre_mm"][1]})
     by = {t["cell"]: t for t in table}
-    additivity = {}
+    additivity, paired_additivity = {}, {}
     for m in BUDGET_METRICS:
         floor, total = by["none"][f"ms_{m}"], by["all"][f"ms_{m}"] - by["none"][f"ms_{m}"]
         parts = sum(by[f"{s} alone"][f"ms_{m}"] - floor for s in sources)
         additivity[m] = {"sum_alone_minus_floor": parts, "all_minus_floor": total,
                          "ratio": parts / total if total > 0 else float("nan")}
-    total = additivity["tre_centre_mm"]["all_minus_floor"]
+        parts, total = sum(by[f"{s} alone"][f"paired_ms_{m}"] for s in sources), by["all"][f"paired_ms_{m}"]
+        paired_additivity[m] = {"sum_alone": parts, "all": total, "ratio": parts / total if total > 0 else float("nan")}
+    unpaired_total = additivity["tre_centre_mm"]["all_minus_floor"]
+    paired_total = by["all"]["paired_ms_tre_centre_mm"]
     for t in table:
-        ms = t["ms_tre_centre_mm"]
-        if t["cell"].endswith(" alone"):
-            t["share"] = (ms - by["none"]["ms_tre_centre_mm"]) / total if total > 0 else float("nan")
+        if np.isfinite(paired_total) and paired_total > 0:
+            t["share"] = t["paired_ms_tre_centre_mm"] / paired_total
+        elif t["cell"].endswith(" alone"):
+            t["share"] = (t["ms_tre_centre_mm"] - by["none"]["ms_tre_centre_mm"]) / unpaired_total \
+                if unpaired_total > 0 else float("nan")
         elif t["cell"].endswith(" off"):
-            t["share"] = (by["all"]["ms_tre_centre_mm"] - ms) / total if total > 0 else float("nan")
+            t["share"] = (by["all"]["ms_tre_centre_mm"] - t["ms_tre_centre_mm"]) / unpaired_total \
+                if unpaired_total > 0 else float("nan")
         else:
             t["share"] = 1.0 if t["cell"] == "all" else 0.0
-    return {"sources": sources, "rows": table, "additivity": additivity}
+    return {"sources": sources, "rows": table, "additivity": additivity, "paired_additivity": paired_additivity}
 
 
 def table_text(budget: dict) -> str:
-    """The budget as a Markdown table, then the additivity check."""
-    lines = ["| cell | seeds | rotation RMS (deg) | translation RMS (mm) | TRE centre RMS (mm) | share of TRE^2 excess |",
-             "|---|---:|---:|---:|---:|---:|"]
+    """The budget as a Markdown table, then the additivity checks (paired, then unpaired)."""
+    lines = ["| cell | seeds | rotation RMS (deg) | translation RMS (mm) | TRE centre RMS (mm) | paired change of X "
+             "rotation / translation / TRE centre, RMS | share of the TRE's paired variance |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
     for t in budget["rows"]:
         fail = f" ({t['n_failed']} failed)" if t["n_failed"] else ""
+        paired = " / ".join(f"{np.sqrt(t[f'paired_ms_{m}']):.4f}" for m in BUDGET_METRICS)
         lines.append(f"| {t['cell']} | {t['n']}{fail} | {t['rms_rotation_error_deg']:.4f} | {t['rms_translation_error_mm']:.4f} "
-                     f"| {t['rms_tre_centre_mm']:.4f} | {100 * t['share']:.0f}% |")
+                     f"| {t['rms_tre_centre_mm']:.4f} | {paired} | {100 * t['share']:.0f}% |")
     lines.append("")
+    for m, a in budget.get("paired_additivity", {}).items():
+        lines.append(f"additivity ({m}, paired, mean squares): sum over sources alone of |alone - none|^2 = "
+                     f"{a['sum_alone']:.4g}, |all - none|^2 = {a['all']:.4g}, ratio {a['ratio']:.3f}")
     for m, a in budget["additivity"].items():
-        lines.append(f"additivity ({m}, mean squares): sum over sources alone of (alone - none) = "
+        lines.append(f"additivity ({m}, unpaired, mean squares): sum over sources alone of (alone - none) = "
                      f"{a['sum_alone_minus_floor']:.4g}, all - none = {a['all_minus_floor']:.4g}, ratio {a['ratio']:.3f}")
     return "\n".join(lines) + "\n"
 
@@ -191,9 +248,12 @@ def budget_figure(path, budget: dict) -> None:
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(range(len(rows)), labels)
     axes[0].invert_yaxis()
-    ratio = budget["additivity"]["tre_centre_mm"]["ratio"]
+    ratio = budget.get("paired_additivity", {}).get("tre_centre_mm", {}).get("ratio", float("nan"))
+    kind = "paired"
+    if not np.isfinite(ratio):
+        ratio, kind = budget["additivity"]["tre_centre_mm"]["ratio"], "unpaired"
     fig.suptitle(f"error budget: red = the source alone (with the floor), blue = all but the source; "
-                 f"additivity ratio (TRE^2) {ratio:.2f}")
+                 f"additivity ratio (TRE^2, {kind}) {ratio:.2f}")
     _save(fig, Path(path))
 
 
@@ -208,7 +268,8 @@ def write_budget(out, rows: list[dict], sources: list[str], meta: dict) -> dict:
     budget = {"format": "mapcal.budget/1", **budget_table(rows, sources), "meta": meta}
     atomic_write_json(out / "budget.json", budget)
     buf = io.StringIO()
-    fields = ("cell", "on", "n", "n_failed", *(f"rms_{m}" for m in BUDGET_METRICS), "share")
+    fields = ("cell", "on", "n", "n_failed", *(f"rms_{m}" for m in BUDGET_METRICS),
+              *(f"paired_ms_{m}" for m in BUDGET_METRICS), "n_paired", "share")
     writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n", extrasaction="ignore")
     writer.writeheader()
     writer.writerows({**t, "on": " ".join(t["on"])} for t in budget["rows"])
