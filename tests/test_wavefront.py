@@ -156,11 +156,11 @@ def _rehearse(config, seed: int, folder) -> tuple:
 def test_an_unknown_half_microsecond_delay_is_recovered_and_x_stays_as_good(tmp_path):
     """Issue 19's must-hold: with an unknown system delay of 0.5 us (0.741 mm of every path) the range-offset
     nuisance recovers it within 3 of its own SDs and X's translation error stays within 1.3x of the no-delay
-    run's. configs/sim.toml's rig (its artefacts: the channels' 2 ns delay spread, the water 1 C off) on the
-    3^3 grid of the error budget's cells, seeds 0-7, the delay unknown to the pipeline (prior SD 1 mm).
-    Measured (2026-12-22): X translation RMS 0.130 mm without the delay, 0.133 mm with it (1.03x); every offset
-    within 2.4 SD. The code before (no wavefront offsets, no gains, the offset taken as known): 0.119 and 0.195 mm
-    (1.63x)."""
+    run's. configs/sim.toml's rig without its other error sources (conftest.without_rig_sources: its artefacts, the
+    channels' 2 ns delay spread, the water 1 C off) on the 3^3 grid of the error budget's cells, seeds 0-7, the delay unknown to the pipeline (prior SD 1 mm).
+    Measured (2026-12-22, the pool's row in the data's units, the noise keyed by pose): X translation RMS 0.094 mm
+    without the delay, 0.099 mm with it (1.05x); every offset within 1.9 SD. The code before (no wavefront offsets,
+    no gains, the offset taken as known): 0.102 and 0.174 mm (1.72x). (Seeds 0-15: 0.98x and 1.59x.)"""
     import dataclasses
 
     from mapcal.calibration.estimators import calibrate
@@ -168,9 +168,10 @@ def test_an_unknown_half_microsecond_delay_is_recovered_and_x_stays_as_good(tmp_
     from mapcal.config import load_config
     from mapcal.study.budget import budget_config
 
-    from conftest import ROOT
+    from conftest import ROOT, without_rig_sources
 
-    base = budget_config(load_config(ROOT / "configs" / "sim.toml"), "grid", 3)
+    (tmp_path / "rig.toml").write_text(without_rig_sources((ROOT / "configs" / "sim.toml").read_text()))
+    base = budget_config(load_config(tmp_path / "rig.toml"), "grid", 3)
     unknown = base.calibration.model_copy(update={"noise": base.calibration.noise.model_copy(
         update={"range_offset_sd_mm": 1.0})})
     error = {(d, how): [] for d in (0.0, DELAY_S) for how in ("unknown", "before")}
@@ -209,10 +210,11 @@ def test_calibrate_run_dir_uses_the_runs_wavefront_offsets(tmp_path, capsys):
     from mapcal.config import load_config
     from mapcal.study.budget import budget_config
 
-    from conftest import ROOT
+    from conftest import ROOT, without_rig_sources
 
-    text = (ROOT / "configs" / "sim.toml").read_text(encoding="utf-8").replace(
-        "noise = { range_scale_sd = 0.0012 }", "noise = { range_scale_sd = 0.0012, range_offset_sd_mm = 1.0 }")
+    text = without_rig_sources((ROOT / "configs" / "sim.toml").read_text(encoding="utf-8"))
+    text = text.replace("noise = { range_scale_sd = 0.0012 }", "noise = { range_scale_sd = 0.0012, range_offset_sd_mm = 1.0 }")
+    assert "range_offset_sd_mm = 1.0" in text
     (tmp_path / "unknown.toml").write_text(text, encoding="utf-8")
     base = budget_config(load_config(tmp_path / "unknown.toml"), "grid", 3)
     config = base.model_copy(update={"simulation": base.simulation.model_copy(update={"system_delay_s": DELAY_S})})
@@ -227,3 +229,45 @@ def test_calibrate_run_dir_uses_the_runs_wavefront_offsets(tmp_path, capsys):
     assert main(["calibrate", str(tmp_path / "run"), "--config", str(tmp_path / "unknown.toml")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "not determined" in err and err.count("\n") == 1
+
+
+def test_the_noise_models_scale_does_not_change_how_much_the_wavefront_counts(tmp_path):
+    """The data rows are whitened by the noise model and the covariance is scaled by their reduced chi-square, so the
+    model's overall scale must not matter; the wavefront measurements have absolute SDs. The same run (0.5 us
+    delay, estimated with a 1 mm prior) calibrated with the default noise model and with every SD in it x10 gives
+    the same X, the same offset and the same covariance (measured: offset 0.913 +- 0.104 mm both ways, truth
+    0.741 mm). Before, the wavefront row was whitened by its SD alone and so counted 1 / chi2 times too much, and
+    x10 changed the offset's SD from 0.124 to 0.208 mm and X's z translation SD from 0.098 to 0.343 mm. And a prior of
+    0.03 mm, better than the wavefront's ~0.1 mm, keeps the offset a consider term under either scale (before it was
+    "estimated" under both: the data's chi-square made the wavefront look ~6x better than it is)."""
+    from mapcal.calibration.estimators import calibrate
+    from mapcal.config import load_config
+    from mapcal.study.budget import budget_config
+
+    from conftest import ROOT, without_rig_sources
+
+    (tmp_path / "rig.toml").write_text(without_rig_sources((ROOT / "configs" / "sim.toml").read_text()))
+    base = budget_config(load_config(tmp_path / "rig.toml"), "grid", 3)
+    config = base.model_copy(update={"simulation": base.simulation.model_copy(update={"system_delay_s": DELAY_S})})
+    obs, _ = _rehearse(config, 2, tmp_path / "run")
+    noise = config.calibration.noise
+    slots = ("lateral_mm", "axial_mm", "elevation_mm", "range_mm", "midplane_mm")
+    results = {}
+    for prior in (1.0, 0.03):
+        for scale in (1.0, 10.0):
+            scaled = noise.model_copy(update={"range_offset_sd_mm": prior,
+                                              **{k: getattr(noise, k) * scale for k in slots}})
+            results[prior, scale] = calibrate(obs, config.calibration.model_copy(update={"noise": scaled}))
+
+    def offset(r):
+        return next(n for n in r.nuisance if n["name"] == "range_offset_mm")
+
+    a, b = results[1.0, 1.0], results[1.0, 10.0]
+    assert offset(a)["estimated"] and offset(b)["estimated"]
+    assert offset(a)["value"] == pytest.approx(offset(b)["value"], abs=2e-3)
+    assert offset(a)["sd"] == pytest.approx(offset(b)["sd"], rel=0.02)
+    np.testing.assert_allclose(a.image_to_tcp[:3, 3], b.image_to_tcp[:3, 3], atol=2e-3)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=0.05, atol=1e-4 * np.abs(a.covariance).max())
+    for scale in (1.0, 10.0):
+        kept = offset(results[0.03, scale])
+        assert not kept["estimated"] and "no better than its prior" in kept["why"], kept

@@ -195,11 +195,22 @@ def fit_joint_nuisance(
         }[robust_loss]
         return float(rho.sum())
 
-    wf_value, wf_weight, wf_coef = pseudo_rows(wavefront, nuisance)
+    wf_value, wf_inverse_sd, wf_coef = pseudo_rows(wavefront, nuisance)
     extra = len(wf_value) > 0  # one extra row: slot k the k-th wavefront measurement (at most 2 <= 3 slots)
     used = ms.weight > 0
     if extra:
         used = np.vstack([used, np.arange(3) < len(wf_value)])
+
+    def data_chi2(res) -> float:
+        """The data rows' reduced chi-square (their robust weights; the wavefront row left out)."""
+        w = np.where(ms.weight > 0, weights(res[:len(ms.weight)]), 0.0)
+        return max(float((w * res[:len(ms.weight)] ** 2).sum()) / max(float(w.sum()) - len(free), 1.0), 1e-300)
+
+    # The wavefront row's SD is absolute; the data rows are whitened by the noise model, whose scale the covariance
+    # takes from their reduced chi-square. The row is whitened in the data's units (weight sqrt(chi2_data) / sd),
+    # so that after that scaling its variance is its own: weighted 1 / sd it would count 1 / chi2_data times too
+    # much (the default noise model, 0.5 mm, is ~5x the segmentation's scatter: chi2_data ~ 0.03).
+    wf_weight = wf_inverse_sd.copy()
 
     def evaluate(x, c, nu):
         res, jac = residuals(ms, x, c, jacobian=True, nuisance=nu if nuisance else None)
@@ -222,40 +233,52 @@ def fit_joint_nuisance(
             row[0, :len(wf_value)] = wavefront_part
         return np.concatenate([derivative, row])
 
-    lam = 1e-6
-    res, jac = evaluate(x, c, nu)
-    cost = robust_cost(res)
-    for _ in range(max_iterations):
-        w = np.sqrt(weights(res))
-        j = (jac * w[..., None]).reshape(-1, jac.shape[2])[:, free]
-        r = (res * w).ravel()
-        h, g = j.T @ j, j.T @ r
-        damp = lam * np.diag(np.maximum(np.diag(h), 1e-12))
-        try:
-            delta = -np.linalg.solve(h + damp, g)
-        except np.linalg.LinAlgError:
-            raise InputError("the calibration is unobservable from this pose set (singular normal equations)") from None
-        step = np.zeros(9 + len(NUISANCES))
-        step[free] = delta
-        x_new, c_new = update(x, c, step[:9])
-        nu_new = nu + step[9:]
-        res_new, jac_new = evaluate(x_new, c_new, nu_new)
-        cost_new = robust_cost(res_new)
-        if cost_new <= cost:
-            x, c, nu, res, jac = x_new, c_new, nu_new, res_new, jac_new
-            converged = cost - cost_new <= 1e-12 * max(cost, 1e-30) or np.abs(step).max() < 1e-12
-            cost = cost_new
-            lam = max(lam * 0.2, 1e-12)
-            if converged:
-                break
-        else:
-            lam *= 10.0
-            if lam > 1e12:
-                break
+    def levenberg_marquardt(x, c, nu):
+        lam = 1e-6
+        res, jac = evaluate(x, c, nu)
+        cost = robust_cost(res)
+        for _ in range(max_iterations):
+            w = np.sqrt(weights(res))
+            j = (jac * w[..., None]).reshape(-1, jac.shape[2])[:, free]
+            r = (res * w).ravel()
+            h, g = j.T @ j, j.T @ r
+            damp = lam * np.diag(np.maximum(np.diag(h), 1e-12))
+            try:
+                delta = -np.linalg.solve(h + damp, g)
+            except np.linalg.LinAlgError:
+                raise InputError("the calibration is unobservable from this pose set (singular normal equations)") from None
+            step = np.zeros(9 + len(NUISANCES))
+            step[free] = delta
+            x_new, c_new = update(x, c, step[:9])
+            nu_new = nu + step[9:]
+            res_new, jac_new = evaluate(x_new, c_new, nu_new)
+            cost_new = robust_cost(res_new)
+            if cost_new <= cost:
+                x, c, nu, res, jac = x_new, c_new, nu_new, res_new, jac_new
+                converged = cost - cost_new <= 1e-12 * max(cost, 1e-30) or np.abs(step).max() < 1e-12
+                cost = cost_new
+                lam = max(lam * 0.2, 1e-12)
+                if converged:
+                    break
+            else:
+                lam *= 10.0
+                if lam > 1e12:
+                    break
+        return x, c, nu, res, jac
+
+    if extra:  # the data's chi-square at the start, then at the solution until the row's weight settles
+        wf_weight = wf_inverse_sd * np.sqrt(data_chi2(evaluate(x, c, nu)[0]))
+    x, c, nu, res, jac = levenberg_marquardt(x, c, nu)
+    for _ in range(4 if extra else 0):
+        settled = wf_inverse_sd * np.sqrt(data_chi2(res))
+        if np.allclose(settled, wf_weight, rtol=0.02):
+            break
+        wf_weight = settled
+        x, c, nu, res, jac = levenberg_marquardt(x, c, nu)
     w = np.where(used, weights(res), 0.0).ravel()  # the weights the fit converged to (1: linear loss)
     j = jac.reshape(-1, jac.shape[2])[:, free]
     n_used = int(used.sum())
-    chi2 = float((w * res.ravel() ** 2).sum() / max(float(w.sum()) - j.shape[1], 1.0))
+    chi2 = data_chi2(res) if extra else float((w * res.ravel() ** 2).sum() / max(float(w.sum()) - j.shape[1], 1.0))
     size = 9 + len(nuisance)
     keep = np.r_[np.arange(9), 9 + np.asarray(nuisance, int)].astype(int)  # rows of the returned covariance
     at = np.searchsorted(keep, free)  # where the free parameters sit in it

@@ -110,12 +110,15 @@ def choose_nuisances(obs: Observations, cfg: CalibrationConfig, image_to_tcp, el
     ms = MeasurementSet.from_observations(obs, cfg.noise)
     res, jac = residuals(ms, image_to_tcp, element_mm, jacobian=True)
     jac = np.concatenate([jac, nuisance_jacobian(ms, image_to_tcp, element_mm)], axis=2).reshape(-1, 9 + len(NUISANCES))
+    chi2 = max(float((res**2).sum()) / max(int((ms.weight > 0).sum()) - 9, 1), 1e-300)
+    # absolute units: the data rows' information scaled by their reduced chi-square (the noise model's scale), the
+    # wavefront measurements' by their own SDs (absolute), used while the common offset is free
+    jac = jac / np.sqrt(chi2)
     n_rows = jac.shape[0]
-    if wavefront:  # d(measurement residual)/d nuisance, used while the common offset is free (wavefront.pseudo_rows)
+    if wavefront:  # d(measurement residual)/d nuisance (wavefront.pseudo_rows)
         rows = np.zeros((len(wavefront), 9 + len(NUISANCES)))
         rows[:, 9:] = [m.coefficients() / m.sd_mm for m in wavefront]
         jac = np.vstack([jac, rows])
-    chi2 = max(float((res**2).sum()) / max(int((ms.weight > 0).sum()) - 9, 1), 1e-300)
     setting = {0: cfg.nuisance.range_offset, 1: cfg.nuisance.range_offset, 2: cfg.nuisance.range_scale}
     # a linear-array offset beyond the bi-plane rows' needs both kinds of rows
     both = bool(np.any(ms.uses_range) and np.any(~ms.uses_range))
@@ -139,12 +142,12 @@ def choose_nuisances(obs: Observations, cfg: CalibrationConfig, image_to_tcp, el
         corr = np.abs(cov[-1, :-1]) / (sd[-1] * sd[:-1])
         worst = int(np.argmax(corr))
         other = _PARAMETERS[worst] if worst < 9 else NUISANCES[chosen[worst - 9]]
-        x_sd = predicted_sd(cov * chi2)
+        x_sd = predicted_sd(cov)
         if deficient or corr[worst] > cfg.nuisance.max_correlation:
             why[k] = (f"fixed: not determined by these data (|correlation| {corr[worst]:.4f} with {other}, limit "
                       f"{cfg.nuisance.max_correlation:g}{'; information rank-deficient' if deficient else ''})")
-        elif 0 < prior[k] <= sd[-1] * np.sqrt(chi2):
-            why[k] = (f"fixed: the data determine it (SD {sd[-1] * np.sqrt(chi2):.3g}) no better than its prior SD "
+        elif 0 < prior[k] <= sd[-1]:
+            why[k] = (f"fixed: the data determine it (SD {sd[-1]:.3g}) no better than its prior SD "
                       f"{prior[k]:.3g}, which X's covariance includes")
         elif not (x_sd.rotation_deg <= cfg.max_sd_rotation_deg and x_sd.translation_mm <= cfg.max_sd_translation_mm):
             why[k] = (f"fixed: with it free X's predicted SD ({x_sd.rotation_deg:.3g}°, {x_sd.translation_mm:.3g} mm) "

@@ -11,7 +11,9 @@ agrees on. The screen finds such rows before the final fit and its covariance:
    chi-square with d = 2 (linear-array row) or 3 (bi-plane or midplane row) degrees of freedom; a row with
    t above the chi-square (1 - ``cfg.outlier_alpha``) quantile is excluded;
 3. the plain ML fit (linear loss, the configured noise model) on the remaining rows, and again 2-3 with the
-   scales and residuals of that fit until the set of excluded rows no longer changes.
+   residuals of that fit and the remaining rows' RMS per kind as the scales (their scatter, tails included: the
+   bi-plane elevation's errors are heavy-tailed, and a MAD scale flagged good 3-D rows 0.1 mm off) until the set
+   of excluded rows no longer changes.
 
 Pure functions of the observations; no start from truth (the start is the caller's closed form).
 """
@@ -85,13 +87,16 @@ def _kinds(ms: MeasurementSet, obs: Observations) -> np.ndarray:
     return np.where(ms.weight > 0, kind, -1)
 
 
-def _scales(res: np.ndarray, kind: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """(len(KINDS),) robust scale of the whitened residuals of each kind over ``rows`` (1 with too few)."""
+def _scales(res: np.ndarray, kind: np.ndarray, rows: np.ndarray, robust: bool = True) -> np.ndarray:
+    """(len(KINDS),) scale of the whitened residuals of each kind over ``rows`` (1 with too few): robust
+    (1.4826·MAD, for rows that may hold gross errors) or their RMS (for rows already screened: the scatter they
+    have, tails included; the bi-plane elevation's errors are heavy-tailed, RMS ~2x the MAD's estimate)."""
     out = np.ones(len(KINDS))
     for k in range(len(KINDS)):
         r = res[rows][kind[rows] == k]
         if r.size >= MIN_ROWS_PER_KIND:
-            out[k] = max(MAD_TO_SD * float(np.median(np.abs(r))), MIN_SCALE)
+            value = MAD_TO_SD * float(np.median(np.abs(r))) if robust else float(np.sqrt(np.mean(r**2)))
+            out[k] = max(value, MIN_SCALE)
     return out
 
 
@@ -119,7 +124,8 @@ def screen(obs: Observations, cfg: CalibrationConfig, x0: np.ndarray, c0: np.nda
     inlier = every
     for round_ in range(MAX_ROUNDS):
         res, _ = residuals(ms, x, c)
-        scale = _scales(res, kind, inlier)  # first round: every row (the MAD is robust to a minority of outliers)
+        # first round: every row, the MAD (robust to a minority of gross errors); then the inliers' RMS
+        scale = _scales(res, kind, inlier, robust=round_ == 0)
         z = np.where(used, res / scale[np.maximum(kind, 0)], 0.0)
         stat = (z**2).sum(axis=1)
         new = stat <= threshold

@@ -341,11 +341,16 @@ def _decision(group: int, kind: str, poses: np.ndarray, transforms: np.ndarray, 
             "q": None if q is None else np.asarray(q).tolist(), "elevation_axis_base": elevation.tolist(), **extra}
 
 
+WARMUP_ROUNDS = 2  # a second round of warm-up groups at half the step when the first leaves X undetermined
+
+
 def warmup_decision(config: Config, midplane: dict, group: int, estimate: Estimate | None = None) -> dict:
-    """Warm-up group ``group`` (< 13) about the element's midplane-search position, planned from the CAD X (or
-    from ``estimate``); its virtual phantom ``warmup_spacing_mm`` across (a wrong X turns long translations out
-    of the thin imaging slab)."""
+    """Warm-up group ``group`` (< 13 · WARMUP_ROUNDS) about the element's midplane-search position, planned from the
+    CAD X (or from ``estimate``); its virtual phantom ``warmup_spacing_mm`` across (a wrong X turns long
+    translations out of the thin imaging slab). Groups 13-25 are the second round: the same turns at half the step
+    (under a poor CAD pose the first round's larger turns take the element out of the beam too often)."""
     proto = config.protocol
+    n = len(warmup_rotations(proto.warmup_step_deg))
     ref_pose = np.asarray(midplane["corrected_tcp_pose"], float)
     ref_mm = pose_to_transform(ref_pose)
     target = np.asarray(midplane["element_image_mm"], float)
@@ -354,7 +359,7 @@ def warmup_decision(config: Config, midplane: dict, group: int, estimate: Estima
         c = (ref_mm @ x @ np.append(target, 1.0))[:3]  # the element in Base, as the CAD X puts it
     else:
         x, c = estimate.x, estimate.c
-    rotation = warmup_rotations(proto.warmup_step_deg)[group][None]
+    rotation = warmup_rotations(proto.warmup_step_deg / 2 ** (group // n))[group % n][None]
     layout = layout_offsets_mm(proto.model_copy(update={"spacing_mm": proto.warmup_spacing_mm}))
     transforms = group_transforms(rotation, ref_mm, x, c, target, layout)[0]
     rotvec = Rotation.from_matrix(rotation[0]).as_rotvec(degrees=True)
@@ -466,7 +471,7 @@ def run_adaptive(rig, config: Config, run: RunDirectory, midplane: dict, pipelin
     target = np.asarray(midplane["element_image_mm"], float)
     cad_rows = midplane.get("cad_axis_rows") or midplane.get("rows") or []  # the searches along the CAD axis
     research, research_rows, n_research = list(config.midplane.adaptive_lateral_mm), [], 0
-    n_warmup = len(warmup_rotations(proto.warmup_step_deg))
+    n_warmup = len(warmup_rotations(proto.warmup_step_deg)) * WARMUP_ROUNDS
     stored = run.decisions()
     recorded = {a.index: a for a in run.acquisitions(rf=False)}
     offsets = local_search_offsets(config)
