@@ -56,6 +56,31 @@ def inside_95(tables, cfg, truth_x) -> tuple[float, list[float]]:
     return sum(v <= chi2.ppf(0.95, 6) for v in d2) / len(d2), d2
 
 
+#: configs/sim.toml's noise priors without the rig sources' (the range-scale term, which the thermometer needs)
+_NOISE_WITHOUT_SOURCES = "noise = { range_scale_sd = 0.0012 }"
+
+
+def without_rig_sources(text: str) -> str:
+    """configs/sim.toml's text (or a copy of it) with the rig's error sources of docs/simulation.md "Error sources"
+    turned off (the arm's DH residual, the encoders, the system delay, the probe's tolerances; not the thermometer)
+    and the calibration's priors for them removed: the rig before those sources were on by default, on which
+    issue 16's X goal (0.3 mm, 0.2 deg) is specified."""
+    import re  # noqa: PLC0415
+
+    from mapcal.study.budget import SOURCES  # noqa: PLC0415
+
+    for name, keys in SOURCES.items():
+        if name == "thermometer":
+            continue
+        for key, off in keys.items():
+            text, n = re.subn(rf"^{key} = [^\n]*$", f"# {key} off" if off is None else f"{key} = {off!r}", text,
+                              count=1, flags=re.M)
+            assert n == 1, key
+    text, n = re.subn(r"^noise = \{[^\n]*\}$", _NOISE_WITHOUT_SOURCES, text, count=1, flags=re.M)
+    assert n == 1
+    return text
+
+
 def run_cli(*args, cwd=ROOT, env=None, timeout=600) -> tuple[int, str, str]:
     """Run ``python -m mapcal.cli ARGS`` to the end; (exit status, stdout, stderr)."""
     proc = subprocess.run([sys.executable, "-m", "mapcal.cli", *map(str, args)], capture_output=True, text=True,

@@ -6,6 +6,7 @@ tests/data/rehearsal_seed0_*: the default rehearsal (`mapcal rehearse --seed 0`,
 commit 20fba1d: its observations.csv (rewritten with the midplane column), its truth, and its ml calibration."""
 
 import json
+import tomllib
 
 import numpy as np
 import pytest
@@ -17,14 +18,16 @@ from mapcal.calibration.observability import inverse_information, predicted_sd, 
 from mapcal.calibration.observations import (Observations, observations_to_csv_text, read_observations_csv,
                                              write_observations_csv)
 from mapcal.calibration.synthetic import grid_rotations, phantom_offsets_mm, random_image_to_tcp, simulate
-from mapcal.config import CalibrationConfig, NoiseModel, config_from_dict, load_config
+from mapcal.config import CalibrationConfig, NoiseModel, config_from_dict
 from mapcal.errors import InputError, Unobservable
 from mapcal.protocol.evaluation import evaluate, holdout_split
 
-from conftest import ROOT, run_cli
+from conftest import ROOT, run_cli, without_rig_sources
 DATA = ROOT / "tests" / "data"
 REHEARSAL_CSV = DATA / "rehearsal_seed0_observations.csv"
-CFG = load_config(ROOT / "configs" / "sim.toml").calibration
+# configs/sim.toml's calibration settings as the stored table's rehearsal had them (before the rig's error sources
+# and their priors were on by default)
+CFG = config_from_dict(tomllib.loads(without_rig_sources((ROOT / "configs" / "sim.toml").read_text()))).calibration
 # the table predates the nuisance parameters (issue 19): its checks are of X and the screen, with them fixed
 CFG = CFG.model_copy(update={"nuisance": CFG.nuisance.model_copy(update={"range_offset": "fixed", "range_scale": "fixed"})})
 LOOSE = CFG.model_copy(update={"max_sd_rotation_deg": 180.0, "max_sd_translation_mm": 1000.0})

@@ -141,10 +141,14 @@ def test_dry_run_moves_nothing(tmp_path):
 
 
 def _mount_10_config(tmp_path, midplane: str = ""):
-    """configs/sim.toml with the holder 10 mm and 10 deg off its CAD pose (and ``midplane`` lines in [midplane])."""
+    """configs/sim.toml with the holder 10 mm and 10 deg off its CAD pose (and ``midplane`` lines in [midplane]), the
+    rig's other error sources off (conftest.without_rig_sources: the rig these seeds' cases were found on; with
+    the error sources on, seed 7's extra search sees the element)."""
     from mapcal.config import load_config
 
-    text = (ROOT / "configs" / "sim.toml").read_text()
+    from conftest import without_rig_sources
+
+    text = without_rig_sources((ROOT / "configs" / "sim.toml").read_text())
     text = text.replace("mount_error_mm = [2.0, 5.0]", "mount_error_mm = [10.0, 10.0]")
     text = text.replace("mount_error_deg = [2.0, 5.0]", "mount_error_deg = [10.0, 10.0]")
     assert text.count("[10.0, 10.0]") == 2
