@@ -2,7 +2,7 @@
 visited: the plan's travel-time optimiser breaks near-ties in its visiting order differently under a micrometre
 change of the rig (the error budget's encoder quantisation reordered seed 7's 135 poses), and with the noise keyed by
 acquisition index every pose then drew another pose's noise, so the budget's cells stopped being common random
-numbers (the encoder's 24 urad moved X by 0.13 mm RMS over 10 seeds; keyed by pose 0.02 mm)."""
+numbers (the encoder's 24 urad moved X by 0.13 mm RMS over 10 seeds; keyed by pose 0.026 mm)."""
 
 from __future__ import annotations
 
