@@ -19,7 +19,7 @@ from .model import NUISANCES, MeasurementSet, nuisance_jacobian, predict, residu
 from .observability import fisher_covariance, inverse_information, require_observable
 from .observations import Observations, check_pure_translations
 from .registration import pose_groups, register_partial, register_points, roll_from_midplane, roll_transform
-from .wavefront import pseudo_rows
+from .wavefront import MIN_GROUPS, pseudo_rows
 
 MIN_POSE_GROUPS = 3
 
@@ -311,7 +311,7 @@ def fit_joint_nuisance(
 
 
 def group_inflation_covariance(jac: np.ndarray, wres: np.ndarray, h_inv: np.ndarray, groups: np.ndarray,
-                               cov_noise: np.ndarray, min_groups: int = 20) -> np.ndarray:
+                               cov_noise: np.ndarray, min_groups: int = MIN_GROUPS) -> np.ndarray:
     """(k, k) positive semi-definite addition to the noise covariance ``cov_noise`` (k, k): the part of the
     cluster-robust covariance by pose group, H⁻¹ (Σ_g s_g s_gᵀ) H⁻¹ · G/(G−1) with s_g = Σ_{rows of g} Jᵀ w r, that
     exceeds ``cov_noise`` (its positive eigen-directions). An error the acquisitions of one pose group share (one

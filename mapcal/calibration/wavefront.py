@@ -15,7 +15,8 @@ from .observations import Observations
 
 #: fewer rows with a wavefront offset than this: no measurement from that array
 MIN_ROWS = 20
-#: fewer pose groups than this: the between-group scatter is not used (fit.group_inflation_covariance's rule)
+#: fewer pose groups than this: a between-group scatter is noise and is not used (here and in
+#: fit.group_inflation_covariance)
 MIN_GROUPS = 20
 #: rows whose offset is this many robust SDs (their own SD times the rows' median pull) from the median are left out
 OUTLIER_SIGMAS = 5.0
